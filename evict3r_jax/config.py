@@ -1,0 +1,158 @@
+"""Static model configuration: every size the upstream constructors take, plus presets.
+
+Configs are frozen dataclasses so they can be static arguments of `jax.jit`. The field names follow the
+upstream constructor arguments (``Aggregator``, ``DinoVisionTransformer``, ``CameraHead``, ``DPTHead``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+# DINOv2-with-registers sizes as built by the upstream vit_small/base/large/giant2 factories.
+DINO_SIZES = {
+    "s": dict(embed_dim=384, depth=12, num_heads=6),
+    "b": dict(embed_dim=768, depth=12, num_heads=12),
+    "l": dict(embed_dim=1024, depth=24, num_heads=16),
+    "g": dict(embed_dim=1536, depth=40, num_heads=24),
+}
+
+
+@dataclass(frozen=True)
+class DinoConfig:
+    """A DINOv2 encoder with registers (upstream ``DinoVisionTransformer``).
+
+    Attributes:
+      embed_dim, depth, num_heads, mlp_ratio: transformer sizes.
+      num_register_tokens: DINO register tokens (they get no positional embedding).
+      img_size: training resolution; the positional-embedding grid is ``img_size // patch_size`` square.
+    """
+
+    embed_dim: int = 1024
+    depth: int = 24
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+    num_register_tokens: int = 4
+    img_size: int = 518
+
+    @staticmethod
+    def preset(size: str, **overrides) -> "DinoConfig":
+        return DinoConfig(**{**DINO_SIZES[size], **overrides})
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """StreamVGGT architecture.
+
+    Attributes:
+      patch_size: pixels per patch side (images must be multiples of it).
+      embed_dim, depth, num_heads, mlp_ratio: the aggregator's frame/global blocks (``depth`` pairs).
+      num_register_tokens: aggregator register tokens per frame (camera token + registers = special tokens).
+      patch_embed: ``"dinov2"`` (then ``dino`` is used; its embed_dim must equal ``embed_dim``) or ``"conv"``.
+      rope_freq: 2D RoPE base frequency.
+      camera_trunk_depth, camera_num_heads, camera_mlp_ratio, camera_iterations: the camera head.
+      dpt_features, dpt_out_channels, dpt_layers: the DPT heads (``dpt_layers`` = intermediate_layer_idx).
+      with_track_head: whether checkpoints of this architecture carry ``track_head.*`` keys (not ported; the
+        converter reports them as unused).
+    """
+
+    patch_size: int = 14
+    embed_dim: int = 1024
+    depth: int = 24
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+    num_register_tokens: int = 4
+    patch_embed: str = "dinov2"
+    dino: DinoConfig | None = DinoConfig()
+    rope_freq: float = 100.0
+    camera_trunk_depth: int = 4
+    camera_num_heads: int = 16
+    camera_mlp_ratio: float = 4.0
+    camera_iterations: int = 4
+    dpt_features: int = 256
+    dpt_out_channels: tuple[int, int, int, int] = (256, 512, 1024, 1024)
+    dpt_layers: tuple[int, int, int, int] = (4, 11, 17, 23)
+    with_track_head: bool = True
+
+    def __post_init__(self):
+        if self.patch_embed not in ("dinov2", "conv"):
+            raise ValueError(f"patch_embed must be 'dinov2' or 'conv', got {self.patch_embed!r}")
+        if self.patch_embed == "dinov2":
+            if self.dino is None:
+                raise ValueError("patch_embed='dinov2' needs a DinoConfig")
+            if self.dino.embed_dim != self.embed_dim:
+                raise ValueError(f"DINO embed_dim {self.dino.embed_dim} != aggregator embed_dim {self.embed_dim}")
+        if self.embed_dim % self.num_heads or (self.embed_dim // self.num_heads) % 4:
+            raise ValueError("aggregator head_dim must be an integer divisible by 4 (2D RoPE)")
+        if any(not 0 <= i < self.depth for i in self.dpt_layers):
+            raise ValueError(f"dpt_layers {self.dpt_layers} out of range for depth {self.depth}")
+
+    @property
+    def num_special_tokens(self) -> int:
+        """Camera token + registers; the patch tokens of a frame start at this index."""
+        return 1 + self.num_register_tokens
+
+    @property
+    def head_dim(self) -> int:
+        return self.embed_dim // self.num_heads
+
+    def tokens_per_frame(self, height: int, width: int) -> int:
+        check_image_size(self, height, width)
+        return self.num_special_tokens + (height // self.patch_size) * (width // self.patch_size)
+
+    @property
+    def collected_layers(self) -> tuple[int, ...]:
+        """Aggregator layers whose outputs the heads read (DPT levels and the last layer for the camera)."""
+        return tuple(sorted(set(self.dpt_layers) | {self.depth - 1}))
+
+    def replace(self, **changes) -> "ModelConfig":
+        return dataclasses.replace(self, **changes)
+
+
+def check_image_size(cfg: ModelConfig, height: int, width: int) -> None:
+    if height % cfg.patch_size or width % cfg.patch_size or height <= 0 or width <= 0:
+        raise ValueError(f"image size {height}x{width} (HxW) must be positive multiples of {cfg.patch_size}")
+
+
+def streamvggt_1b() -> ModelConfig:
+    """The released StreamVGGT checkpoint (lch01/StreamVGGT ``checkpoints.pth``): 1,256,537,516 parameters."""
+    return ModelConfig()
+
+
+def tiny() -> ModelConfig:
+    """A seconds-to-compile random-init preset with a conv patch embed (tests, notebooks, the example run)."""
+    return ModelConfig(
+        embed_dim=32, depth=4, num_heads=2, patch_embed="conv", dino=None,
+        camera_trunk_depth=2, camera_num_heads=2,
+        dpt_features=16, dpt_out_channels=(8, 16, 32, 32), dpt_layers=(0, 1, 2, 3), with_track_head=False,
+    )
+
+
+def tiny_dino() -> ModelConfig:
+    """A tiny preset with a real DINOv2-register encoder (5x5 positional grid, interpolated at other sizes)."""
+    return ModelConfig(
+        embed_dim=48, depth=3, num_heads=2, patch_embed="dinov2",
+        dino=DinoConfig(embed_dim=48, depth=2, num_heads=2, img_size=70),
+        camera_trunk_depth=2, camera_num_heads=2,
+        dpt_features=16, dpt_out_channels=(8, 16, 24, 24), dpt_layers=(0, 1, 1, 2), with_track_head=False,
+    )
+
+
+def mid() -> ModelConfig:
+    """A mid-size random-init preset for CPU benchmarks at 518x392 (DINOv2-S width, reduced depth)."""
+    return ModelConfig(
+        embed_dim=384, depth=8, num_heads=6, patch_embed="dinov2",
+        dino=DinoConfig(embed_dim=384, depth=4, num_heads=6),
+        camera_trunk_depth=2, camera_num_heads=6,
+        dpt_features=64, dpt_out_channels=(48, 96, 192, 192), dpt_layers=(1, 3, 5, 7), with_track_head=False,
+    )
+
+
+PRESETS = {"streamvggt_1b": streamvggt_1b, "tiny": tiny, "tiny_dino": tiny_dino, "mid": mid}
+
+
+def preset(name: str) -> ModelConfig:
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None

@@ -1,0 +1,1 @@
+"""Prediction heads: camera (iterative pose refinement) and DPT (depth, world points)."""

@@ -1,0 +1,164 @@
+"""Transformer building blocks shared by DINOv2, the aggregator and the camera trunk.
+
+Parameters are built by the small NNX modules below (names match the upstream module tree, so the converter's
+key table reads like the torch state dict); the forward functions are pure functions of plain dict pytrees.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+from jaxtyping import Array, Float, Int
+
+# Additive value for masked attention logits: finite, so a fully masked row gives a uniform (not NaN) softmax,
+# and so large that exp() underflows to exactly 0 next to any real logit, as upstream's finfo.min mask does.
+MASK_VALUE = -1e30
+
+
+# ----------------------------------------------------------------------------------------------- parameters
+class LayerScale(nnx.Module):
+    def __init__(self, dim: int, init_value: float):
+        self.gamma = nnx.Param(jnp.full((dim,), init_value, jnp.float32))
+
+
+class Mlp(nnx.Module):
+    def __init__(self, dim: int, hidden: int, out: int, *, rngs: nnx.Rngs):
+        self.fc1 = nnx.Linear(dim, hidden, rngs=rngs)
+        self.fc2 = nnx.Linear(hidden, out, rngs=rngs)
+
+
+class Attention(nnx.Module):
+    def __init__(self, dim: int, num_heads: int, qk_norm: bool, *, rngs: nnx.Rngs):
+        self.qkv = nnx.Linear(dim, 3 * dim, rngs=rngs)
+        if qk_norm:
+            self.q_norm = nnx.LayerNorm(dim // num_heads, rngs=rngs)
+            self.k_norm = nnx.LayerNorm(dim // num_heads, rngs=rngs)
+        self.proj = nnx.Linear(dim, dim, rngs=rngs)
+
+
+class Block(nnx.Module):
+    """Pre-norm transformer block (upstream ``layers/block.py::Block``) with LayerScale on both branches."""
+
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: float, qk_norm: bool, init_value: float,
+                 *, rngs: nnx.Rngs):
+        self.norm1 = nnx.LayerNorm(dim, rngs=rngs)
+        self.attn = Attention(dim, num_heads, qk_norm, rngs=rngs)
+        self.ls1 = LayerScale(dim, init_value)
+        self.norm2 = nnx.LayerNorm(dim, rngs=rngs)
+        self.mlp = Mlp(dim, int(dim * mlp_ratio), dim, rngs=rngs)
+        self.ls2 = LayerScale(dim, init_value)
+
+
+def stacked_blocks(n: int, dim: int, num_heads: int, mlp_ratio: float, qk_norm: bool, init_value: float,
+                   rngs: nnx.Rngs) -> Block:
+    """``n`` blocks with every parameter stacked on a leading axis, to be run by ``jax.lax.scan``."""
+
+    @nnx.split_rngs(splits=n)
+    @nnx.vmap(in_axes=(0,), out_axes=0)
+    def make(r: nnx.Rngs) -> Block:
+        return Block(dim, num_heads, mlp_ratio, qk_norm, init_value, rngs=r)
+
+    return make(rngs)
+
+
+# ----------------------------------------------------------------------------------------------- forward
+def linear(p: dict, x: Float[Array, "... i"]) -> Float[Array, "... o"]:
+    y = jnp.einsum("...i,io->...o", x, p["kernel"].astype(x.dtype))
+    return y + p["bias"].astype(x.dtype)
+
+
+def layer_norm(p: dict | None, x: Float[Array, "... d"], eps: float) -> Float[Array, "... d"]:
+    """LayerNorm computed in float32 (upstream autocast keeps norms in fp32); ``p=None`` means no affine."""
+    xf = x.astype(jnp.float32)
+    mean = xf.mean(-1, keepdims=True)
+    var = jnp.square(xf - mean).mean(-1, keepdims=True)
+    y = (xf - mean) * jax.lax.rsqrt(var + eps)
+    if p is not None:
+        y = y * p["scale"] + p["bias"]
+    return y
+
+
+def gelu(x: Array) -> Array:
+    # torch nn.GELU() is the exact erf form.
+    return jax.nn.gelu(x, approximate=False)
+
+
+def mlp(p: dict, x: Float[Array, "... d"]) -> Float[Array, "... d"]:
+    return linear(p["fc2"], gelu(linear(p["fc1"], x)))
+
+
+def rope_2d(x: Float[Array, "... n d"], pos: Int[Array, "n 2"], base: float) -> Float[Array, "... n d"]:
+    """Upstream ``RotaryPositionEmbedding2D``: first half of the head dims rotated by y, second half by x.
+
+    Each half uses the rotate-half convention with frequencies 1/base^(2k/half) duplicated across the half.
+    """
+    half = x.shape[-1] // 2
+    inv_freq = 1.0 / (base ** (jnp.arange(0, half, 2, dtype=jnp.float32) / half))
+
+    def rotate(t, coord):
+        angles = coord.astype(jnp.float32)[:, None] * inv_freq[None, :]
+        angles = jnp.concatenate([angles, angles], axis=-1)
+        cos, sin = jnp.cos(angles).astype(t.dtype), jnp.sin(angles).astype(t.dtype)
+        t1, t2 = t[..., : half // 2], t[..., half // 2:]
+        return t * cos + jnp.concatenate([-t2, t1], axis=-1) * sin
+
+    return jnp.concatenate([rotate(x[..., :half], pos[:, 0]), rotate(x[..., half:], pos[:, 1])], axis=-1)
+
+
+def project_qkv(p: dict, x: Float[Array, "... n d"], num_heads: int, pos: Int[Array, "n 2"] | None,
+                rope_base: float | None):
+    """q, k, v as [..., heads, n, head_dim]; q/k after qk-norm (if present) and then RoPE, as upstream."""
+    *lead, n, d = x.shape
+    qkv = linear(p["qkv"], x).reshape(*lead, n, 3, num_heads, d // num_heads)
+    qkv = jnp.moveaxis(qkv, (-3, -2), (0, -3))  # [3, ..., heads, n, head_dim]
+    q, k, v = qkv[0], qkv[1], qkv[2]
+    if "q_norm" in p:
+        q = layer_norm(p["q_norm"], q, 1e-5).astype(x.dtype)
+        k = layer_norm(p["k_norm"], k, 1e-5).astype(x.dtype)
+    if pos is not None:
+        q, k = rope_2d(q, pos, rope_base), rope_2d(k, pos, rope_base)
+    return q, k, v
+
+
+def attention_weights(q: Float[Array, "... h m d"], k: Float[Array, "... h c d"],
+                      allowed: Array | None) -> Float[Array, "... h m c"]:
+    """Softmax(q k^T / sqrt(d)) in float32; ``allowed`` broadcasts to [..., m, c] (False = masked)."""
+    logits = jnp.einsum("...md,...cd->...mc", q, k).astype(jnp.float32) * (q.shape[-1] ** -0.5)
+    if allowed is not None:
+        logits = jnp.where(allowed, logits, MASK_VALUE)
+    return jax.nn.softmax(logits, axis=-1)
+
+
+def attend(q, k, v, allowed=None) -> Float[Array, "... h m d"]:
+    w = attention_weights(q, k, allowed).astype(v.dtype)
+    return jnp.einsum("...mc,...cd->...md", w, v)
+
+
+# An attention core maps (q, k, v) of one block to (output [..., h, n, d], auxiliary result).
+AttentionCore = Callable[[Array, Array, Array], tuple[Array, object]]
+
+
+def plain_core(allowed=None) -> AttentionCore:
+    return lambda q, k, v: (attend(q, k, v, allowed), None)
+
+
+def block(p: dict, x: Float[Array, "... n d"], *, num_heads: int, eps: float, core: AttentionCore,
+          pos: Int[Array, "n 2"] | None = None, rope_base: float | None = None):
+    """x + ls1 * attn(norm1 x); then + ls2 * mlp(norm2 x). Returns (x, the core's auxiliary result)."""
+    h = layer_norm(p["norm1"], x, eps).astype(x.dtype)
+    q, k, v = project_qkv(p["attn"], h, num_heads, pos, rope_base)
+    o, aux = core(q, k, v)
+    o = jnp.moveaxis(o, -3, -2)
+    o = linear(p["attn"]["proj"], o.reshape(*o.shape[:-2], -1))
+    x = x + p["ls1"]["gamma"].astype(x.dtype) * o
+    h = layer_norm(p["norm2"], x, eps).astype(x.dtype)
+    x = x + p["ls2"]["gamma"].astype(x.dtype) * mlp(p["mlp"], h)
+    return x, aux
+
+
+def frame_causal_allowed(frame_of_query: Int[Array, "m"], frame_of_key: Int[Array, "c"]) -> Array:
+    """Upstream's clip mask: a query may see keys of its own and earlier frames."""
+    return frame_of_key[None, :] <= frame_of_query[:, None]

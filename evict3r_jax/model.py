@@ -1,0 +1,85 @@
+"""StreamVGGT: parameter tree and the clip forward (all frames at once, frame-causal global attention).
+
+    cfg = config.tiny()
+    params = init_params(cfg, seed=0)          # a plain dict pytree
+    out = forward(params, images, cfg=cfg)     # images [B, S, H, W, 3] in [0, 1]
+
+The streaming step (``stream.step``) runs the same blocks and heads over a KV cache.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+from jaxtyping import Array, Float
+
+from evict3r_jax import aggregator, geometry
+from evict3r_jax.config import ModelConfig
+from evict3r_jax.heads import camera, dpt
+
+
+class StreamVGGT(nnx.Module):
+    """Parameter container; names follow the upstream module tree (no track head: not ported)."""
+
+    def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
+        self.aggregator = aggregator.Aggregator(cfg, rngs=rngs)
+        self.camera_head = camera.CameraHead(cfg, rngs=rngs)
+        self.depth_head = dpt.DPTHead(cfg, output_dim=2, rngs=rngs)
+        self.point_head = dpt.DPTHead(cfg, output_dim=4, rngs=rngs)
+
+
+def init_params(cfg: ModelConfig, seed: int = 0) -> dict:
+    """Random-init parameters as a plain nested dict (results mean nothing without a checkpoint)."""
+    _, state = nnx.split(StreamVGGT(cfg, rngs=nnx.Rngs(seed)))
+    return nnx.to_pure_dict(state)
+
+
+def abstract_params(cfg: ModelConfig) -> dict:
+    """The parameter tree as ``jax.ShapeDtypeStruct`` leaves, without allocating anything."""
+    abstract = nnx.eval_shape(lambda: StreamVGGT(cfg, rngs=nnx.Rngs(0)))
+    _, state = nnx.split(abstract)
+    return nnx.to_pure_dict(state)
+
+
+def count_params(tree) -> int:
+    return sum(int(x.size) for x in jax.tree_util.tree_leaves(tree))
+
+
+def dense_heads(p: dict, cfg: ModelConfig, collected: Float[Array, "k n p c2"], collect: Sequence[int],
+                image_hw: tuple[int, int]) -> dict:
+    """Depth and world points for n frames from the collected aggregator layers."""
+    patch_tokens = [collected[tuple(collect).index(layer)][:, cfg.num_special_tokens:].astype(jnp.float32)
+                    for layer in cfg.dpt_layers]
+    depth, depth_conf = dpt.dpt_head(p["depth_head"], cfg, patch_tokens, image_hw, "exp")
+    points, points_conf = dpt.dpt_head(p["point_head"], cfg, patch_tokens, image_hw, "inv_log")
+    return dict(depth=depth[..., 0], depth_conf=depth_conf, world_points=points, world_points_conf=points_conf)
+
+
+def camera_outputs(pose_enc: Float[Array, "... 9"], image_hw: tuple[int, int]) -> dict:
+    extrinsic, intrinsic = geometry.pose_encoding_to_extri_intri(pose_enc, image_hw)
+    return dict(pose_enc=pose_enc, extrinsic=extrinsic, intrinsic=intrinsic)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "collect"))
+def forward(params: dict, images: Float[Array, "b s h w 3"], *, cfg: ModelConfig,
+            collect: tuple[int, ...] | None = None) -> dict:
+    """Clip forward (upstream ``StreamVGGT.forward``). Outputs have leading [b, s] axes:
+
+    depth [h, w], depth_conf [h, w], world_points [h, w, 3], world_points_conf [h, w], pose_enc [9],
+    extrinsic [3, 4] (camera-from-world), intrinsic [3, 3]; plus ``pose_enc_iterations`` [iters, b, s, 9] and
+    ``layers`` [len(collect), b, s, p, 2*embed] (the aggregator outputs of the collected layers).
+    """
+    b, s, h, w, _ = images.shape
+    collect = cfg.collected_layers if collect is None else tuple(collect)
+    if not set(cfg.collected_layers) <= set(collect):
+        raise ValueError(f"collect={collect} must include the layers the heads read: {cfg.collected_layers}")
+    layer_out = aggregator.aggregate_clip(params["aggregator"], cfg, images, collect)
+    last = layer_out[collect.index(cfg.depth - 1)].astype(jnp.float32)
+    encs, _ = camera.camera_head(params["camera_head"], cfg, last, camera.clip_trunk_attention(s), None)
+    flat = layer_out.reshape(len(collect), b * s, *layer_out.shape[3:])
+    dense = {k: v.reshape(b, s, *v.shape[1:]) for k, v in dense_heads(params, cfg, flat, collect, (h, w)).items()}
+    return {**dense, **camera_outputs(encs[-1], (h, w)), "pose_enc_iterations": encs, "layers": layer_out}

@@ -1,0 +1,166 @@
+"""Convert a torch state dict onto the abstract params tree of a config, refusing anything incomplete."""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import jax
+import numpy as np
+
+from evict3r_jax.config import ModelConfig
+from weights_convert import rules
+
+log = logging.getLogger(__name__)
+
+
+class ConversionError(ValueError):
+    """The state dict does not fit the config: lists every offending key, leaf or shape."""
+
+
+@dataclass
+class ConversionReport:
+    mapped: int = 0
+    skipped: list[str] = field(default_factory=list)      # recognised, not ported (track head)
+    unmapped: list[str] = field(default_factory=list)     # no rule matches, or the target leaf does not exist
+    unfilled: list[str] = field(default_factory=list)     # JAX leaves (or stacked layers) no key filled
+    mismatched: list[str] = field(default_factory=list)   # "key: torch shape vs expected shape"
+    duplicated: list[str] = field(default_factory=list)   # two keys writing the same leaf slot
+
+    @property
+    def ok(self) -> bool:
+        return not (self.unmapped or self.unfilled or self.mismatched or self.duplicated)
+
+    def summary(self) -> str:
+        lines = [f"mapped {self.mapped} keys; skipped {len(self.skipped)} (not ported: track head); "
+                 f"unmapped {len(self.unmapped)}; unfilled {len(self.unfilled)}; "
+                 f"shape mismatches {len(self.mismatched)}; duplicates {len(self.duplicated)}"]
+        for name, items in (("unmapped source keys", self.unmapped), ("unfilled target leaves", self.unfilled),
+                            ("shape mismatches", self.mismatched), ("duplicated targets", self.duplicated)):
+            if items:
+                lines.append(f"{name}:")
+                lines.extend(f"  {x}" for x in items)
+        return "\n".join(lines)
+
+
+def _flat_leaves(tree) -> dict[str, jax.ShapeDtypeStruct]:
+    out = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        out["/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)] = leaf
+    return out
+
+
+def _unflatten(flat: dict[str, np.ndarray]) -> dict:
+    tree: dict = {}
+    for path, value in flat.items():
+        node = tree
+        parts = path.split("/")
+        for part in parts[:-1]:
+            node = node.setdefault(int(part) if part.isdigit() else part, {})
+        node[parts[-1]] = value
+    return tree
+
+
+def plan(shapes: Mapping[str, tuple[int, ...]], target: dict) -> tuple[ConversionReport, list]:
+    """Check a state-dict layout (key -> torch shape) against an abstract target, allocating nothing.
+
+    Returns the report and the placement list [(key, target path, layer index or None, layout)].
+    """
+    leaves = _flat_leaves(target)
+    report = ConversionReport()
+    placements, filled = [], {}
+    for key, shape in shapes.items():
+        resolved = rules.resolve(key)
+        if resolved is None:
+            report.unmapped.append(f"{key} (no rule)")
+            continue
+        rule, path, layer = resolved
+        if rule.layout == "skip":
+            report.skipped.append(key)
+            continue
+        leaf = leaves.get(path)
+        if leaf is None:
+            report.unmapped.append(f"{key} -> {path} (no such leaf in this config)")
+            continue
+        leaf_shape = tuple(leaf.shape)
+        if layer is not None:
+            if layer >= leaf_shape[0]:
+                report.unmapped.append(f"{key} (layer {layer} >= depth {leaf_shape[0]})")
+                continue
+            leaf_shape = leaf_shape[1:]
+        expected = rules.torch_shape(leaf_shape, rule.layout)
+        if tuple(shape) != expected:
+            report.mismatched.append(f"{key}: {tuple(shape)} vs expected {expected} for {path}")
+            continue
+        slot = (path, layer)
+        if slot in filled:
+            report.duplicated.append(f"{key} and {filled[slot]} -> {path}[{layer}]")
+            continue
+        filled[slot] = key
+        placements.append((key, path, layer, rule.layout))
+        report.mapped += 1
+    for path, leaf in leaves.items():
+        if path not in {p for p, _ in filled}:
+            report.unfilled.append(path)
+            continue
+        layers = {l for p, l in filled if p == path}
+        if None not in layers:
+            missing = sorted(set(range(leaf.shape[0])) - layers)
+            if missing:
+                report.unfilled.append(f"{path} layers {missing}")
+    return report, placements
+
+
+def convert_state_dict(state_dict: Mapping[str, object], cfg: ModelConfig, target: dict | None = None):
+    """torch state dict (tensors or arrays) -> (params as a nested dict of float32 numpy arrays, report).
+
+    Raises ``ConversionError`` listing every unmapped key, unfilled leaf and shape mismatch.
+    """
+    from evict3r_jax.model import abstract_params
+
+    target = abstract_params(cfg) if target is None else target
+    shapes = {k: tuple(v.shape) for k, v in state_dict.items()}
+    report, placements = plan(shapes, target)
+    if not report.ok:
+        raise ConversionError("checkpoint does not match the config:\n" + report.summary())
+    leaves = _flat_leaves(target)
+    out = {p: np.zeros(leaf.shape, np.float32) for p, leaf in leaves.items()}
+    for key, path, layer, layout in placements:
+        value = rules.to_jax_layout(_to_numpy(state_dict[key]), layout)
+        if layer is None:
+            out[path][...] = value
+        else:
+            out[path][layer] = value
+    log.info("converted: %s", report.summary().splitlines()[0])
+    return _unflatten(out), report
+
+
+def _to_numpy(x) -> np.ndarray:
+    if isinstance(x, np.ndarray):
+        return x.astype(np.float32, copy=False)
+    return x.detach().to("cpu").float().numpy()  # a torch tensor (bf16/fp16 checkpoints become float32)
+
+
+def load_torch_state_dict(path: str | os.PathLike) -> Mapping[str, object]:
+    """A .pth/.pt (``weights_only=True``, memory-mapped) or .safetensors state dict; unwraps {"model": ...}."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    if path.endswith(".safetensors"):
+        from safetensors.numpy import load_file
+
+        return load_file(path)
+    import torch
+
+    try:
+        sd = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except RuntimeError:  # old (non-zip) serialisation cannot be memory-mapped
+        sd = torch.load(path, map_location="cpu", weights_only=True)
+    for wrapper in ("model", "state_dict"):
+        if isinstance(sd, dict) and wrapper in sd and isinstance(sd[wrapper], dict):
+            sd = sd[wrapper]
+    if not isinstance(sd, dict):
+        raise ConversionError(f"{path} holds a {type(sd).__name__}, not a state dict")
+    return sd
