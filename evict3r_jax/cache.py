@@ -1,0 +1,150 @@
+"""Static-shape KV caches for streaming: the global-attention cache and the camera-trunk cache.
+
+Every array has a fixed capacity chosen at set-up, so one compiled step serves a whole stream. Slots are
+marked by ``valid``; a new frame's tokens are scattered into free slots, and attention runs over all slots
+with the validity mask. Keys are stored *after* k_norm and RoPE: both are per-token, so this equals upstream's
+re-normalising and re-rotating every cached key at every step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from evict3r_jax import layers
+from evict3r_jax.config import ModelConfig
+
+CAMERA_MODES = ("upstream", "per_iteration")
+
+
+def _pytree(cls):
+    fields = [f.name for f in dataclasses.fields(cls)]
+    return jax.tree_util.register_dataclass(cls, data_fields=fields, meta_fields=[])
+
+
+@_pytree
+@dataclass
+class KVCache:
+    """Global-attention cache of every aggregator layer (L = depth, C = capacity in tokens)."""
+
+    k: Float[Array, "L H C Dh"]   # keys after k_norm and RoPE
+    v: Float[Array, "L H C Dh"]
+    valid: Bool[Array, "L C"]
+    frame_id: Int[Array, "L C"]   # stream index of the frame a slot holds, -1 when empty
+    token_id: Int[Array, "L C"]   # index of the token within its frame (0 = camera token)
+
+
+@_pytree
+@dataclass
+class CameraCache:
+    """Camera-trunk cache: one token per refinement iteration per frame, per trunk block (D blocks)."""
+
+    k: Float[Array, "D H Cc Dh"]
+    v: Float[Array, "D H Cc Dh"]
+    valid: Bool[Array, "Cc"]
+    frame_id: Int[Array, "Cc"]
+    iteration: Int[Array, "Cc"]
+
+
+@_pytree
+@dataclass
+class StreamState:
+    kv: KVCache
+    camera: CameraCache
+    step: Int[Array, ""]          # index of the next frame
+
+
+def init_state(cfg: ModelConfig, image_hw: tuple[int, int], capacity_frames: int,
+               camera_capacity_frames: int | None = None, dtype=jnp.float32) -> StreamState:
+    """An empty stream state. ``capacity_frames`` frames of tokens fit each layer (``C = frames * P``).
+
+    The camera cache holds ``camera_capacity_frames`` frames (default: ``capacity_frames``); past that the
+    oldest frame other than frame 0 is dropped (reported by the step as ``camera_dropped_frame``).
+    """
+    if capacity_frames < 1:
+        raise ValueError(f"capacity_frames must be >= 1, got {capacity_frames}")
+    cam_frames = capacity_frames if camera_capacity_frames is None else camera_capacity_frames
+    if cam_frames < 2:
+        raise ValueError(f"camera_capacity_frames must be >= 2 (frame 0 plus the current), got {cam_frames}")
+    C = capacity_frames * cfg.tokens_per_frame(*image_hw)
+    L, H, Dh = cfg.depth, cfg.num_heads, cfg.head_dim
+    kv = KVCache(k=jnp.zeros((L, H, C, Dh), dtype), v=jnp.zeros((L, H, C, Dh), dtype),
+                 valid=jnp.zeros((L, C), bool), frame_id=jnp.full((L, C), -1, jnp.int32),
+                 token_id=jnp.full((L, C), -1, jnp.int32))
+    Cc = cam_frames * cfg.camera_iterations
+    D, Hc = cfg.camera_trunk_depth, cfg.camera_num_heads
+    Dhc = 2 * cfg.embed_dim // Hc
+    camera = CameraCache(k=jnp.zeros((D, Hc, Cc, Dhc), dtype), v=jnp.zeros((D, Hc, Cc, Dhc), dtype),
+                         valid=jnp.zeros((Cc,), bool), frame_id=jnp.full((Cc,), -1, jnp.int32),
+                         iteration=jnp.full((Cc,), -1, jnp.int32))
+    return StreamState(kv=kv, camera=camera, step=jnp.zeros((), jnp.int32))
+
+
+def free_slots(valid: Bool[Array, "C"], count: int) -> Int[Array, "count"]:
+    """The first ``count`` free slots (index C, out of range, where fewer are free: such writes are dropped)."""
+    return jnp.nonzero(~valid, size=count, fill_value=valid.shape[0])[0]
+
+
+def global_attention_over_cache(frame_index: Int[Array, ""]):
+    """The streaming global attention: write the frame's keys/values into free slots, attend over all slots."""
+
+    def core(q, k, v, layer, kv: KVCache):
+        n = q.shape[-2]
+        slots = free_slots(kv.valid[layer], n)
+        kv = KVCache(
+            k=kv.k.at[layer, :, slots].set(jnp.swapaxes(k[0], 0, 1).astype(kv.k.dtype), mode="drop"),
+            v=kv.v.at[layer, :, slots].set(jnp.swapaxes(v[0], 0, 1).astype(kv.v.dtype), mode="drop"),
+            valid=kv.valid.at[layer, slots].set(True, mode="drop"),
+            frame_id=kv.frame_id.at[layer, slots].set(frame_index, mode="drop"),
+            token_id=kv.token_id.at[layer, slots].set(jnp.arange(n, dtype=jnp.int32), mode="drop"),
+        )
+        keys, values = kv.k[layer].astype(q.dtype), kv.v[layer].astype(q.dtype)
+        out = layers.attend(q[0], keys, values, kv.valid[layer][None, :])
+        return out[None], kv
+
+    return core
+
+
+def claim_camera_slots(cam: CameraCache, iterations: int):
+    """Slots for this frame's iteration tokens: free ones, else those of the oldest frame after frame 0.
+
+    The claimed slots are cleared first, so no iteration of this frame attends to a dropped frame's tokens.
+    Returns (cache, slots [iterations], the frame id dropped to make room or -1).
+    """
+    enough_free = (~cam.valid).sum() >= iterations
+    victim_frame = jnp.min(jnp.where(cam.valid & (cam.frame_id > 0), cam.frame_id, jnp.iinfo(jnp.int32).max))
+    victim_slots = jnp.nonzero(cam.valid & (cam.frame_id == victim_frame), size=iterations,
+                               fill_value=cam.valid.shape[0])[0]
+    slots = jnp.where(enough_free, free_slots(cam.valid, iterations), victim_slots)
+    cam = dataclasses.replace(cam, valid=cam.valid.at[slots].set(False, mode="drop"))
+    return cam, slots, jnp.where(enough_free, -1, victim_frame)
+
+
+def camera_attention_over_cache(slots: Int[Array, "iterations"], frame_index: Int[Array, ""], mode: str):
+    """The streaming camera-trunk attention.
+
+    ``mode="upstream"`` reproduces upstream ``inference()``: iteration k of frame t sees every cached iteration
+    token of earlier frames and iterations 0..k of frame t. ``"per_iteration"`` lets iteration k see only
+    iteration-k tokens, which equals the clip forward.
+    """
+    if mode not in CAMERA_MODES:
+        raise ValueError(f"camera cache mode must be one of {CAMERA_MODES}, got {mode!r}")
+
+    def core(q, k, v, block, it, cam: CameraCache):
+        slot = slots[it]
+        cam = CameraCache(
+            k=cam.k.at[block, :, slot].set(k[0, :, 0].astype(cam.k.dtype), mode="drop"),
+            v=cam.v.at[block, :, slot].set(v[0, :, 0].astype(cam.v.dtype), mode="drop"),
+            valid=cam.valid.at[slot].set(True, mode="drop"),
+            frame_id=cam.frame_id.at[slot].set(frame_index, mode="drop"),
+            iteration=cam.iteration.at[slot].set(it, mode="drop"),
+        )
+        allowed = cam.valid if mode == "upstream" else cam.valid & (cam.iteration == it)
+        out = layers.attend(q[0], cam.k[block].astype(q.dtype), cam.v[block].astype(q.dtype), allowed[None, :])
+        return out[None], cam
+
+    return core
