@@ -62,12 +62,12 @@ def init_state(cfg: ModelConfig, image_hw: tuple[int, int], capacity_frames: int
                camera_capacity_frames: int | None = None, dtype=jnp.float32) -> StreamState:
     """An empty stream state. ``capacity_frames`` frames of tokens fit each layer (``C = frames * P``).
 
-    The camera cache holds ``camera_capacity_frames`` frames (default: ``capacity_frames``); past that the
+    The camera cache holds ``camera_capacity_frames`` frames (default: ``capacity_frames``, at least 2); past that the
     oldest frame other than frame 0 is dropped (reported by the step as ``camera_dropped_frame``).
     """
     if capacity_frames < 1:
         raise ValueError(f"capacity_frames must be >= 1, got {capacity_frames}")
-    cam_frames = capacity_frames if camera_capacity_frames is None else camera_capacity_frames
+    cam_frames = max(capacity_frames, 2) if camera_capacity_frames is None else camera_capacity_frames
     if cam_frames < 2:
         raise ValueError(f"camera_capacity_frames must be >= 2 (frame 0 plus the current), got {cam_frames}")
     C = capacity_frames * cfg.tokens_per_frame(*image_hw)

@@ -1,0 +1,98 @@
+"""weights_convert: the real 1797-key layout, refusals that list every offender, orbax and file round trips."""
+
+import ast
+import os
+
+import jax
+import numpy as np
+import pytest
+
+import goldens
+from evict3r_jax import config, model
+from weights_convert import ConversionError, convert_state_dict, load_checkpoint, load_torch_state_dict, save_checkpoint
+from weights_convert.convert import plan
+
+
+def real_layout():
+    shapes = {}
+    with open(os.path.join(goldens.GOLDEN_DIR, "streamvggt_state_dict.tsv")) as f:
+        for line in f:
+            if not line.startswith("#"):
+                key, shape, _ = line.rstrip("\n").split("\t")
+                shapes[key] = ast.literal_eval(shape)
+    return shapes
+
+
+def test_real_checkpoint_layout_maps_completely_without_allocating():
+    shapes = real_layout()
+    assert len(shapes) == 1797
+    target = model.abstract_params(config.streamvggt_1b())
+    assert all(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree_util.tree_leaves(target))
+    report, placements = plan(shapes, target)
+    assert report.ok, report.summary()
+    assert report.mapped == 1403 and len(report.skipped) == 394
+    assert all(k.startswith("track_head.") for k in report.skipped)
+    # Everything but the track head: 1,256,537,516 - 65,941,396 track-head parameters.
+    assert model.count_params(target) == 1_256_537_516 - 65_941_396
+
+
+@pytest.fixture(scope="module")
+def tiny_sd():
+    cfg, sd, _, _ = goldens.load("tiny_conv")
+    return cfg, sd
+
+
+def test_refuses_and_lists_every_offender(tiny_sd):
+    cfg, sd = tiny_sd
+    bad = dict(sd)
+    bad["aggregator.bogus.weight"] = np.zeros(3)
+    bad["camera_head.extra"] = np.zeros(3)
+    del bad["depth_head.norm.weight"]
+    del bad["aggregator.frame_blocks.2.mlp.fc1.weight"]
+    bad["point_head.projects.0.weight"] = np.zeros((1, 2, 3, 4))
+    with pytest.raises(ConversionError) as err:
+        convert_state_dict(bad, cfg)
+    msg = str(err.value)
+    for needle in ["aggregator.bogus.weight", "camera_head.extra", "depth_head/norm/scale",
+                   "aggregator/frame_blocks/mlp/fc1/kernel layers [2]", "point_head.projects.0.weight: (1, 2, 3, 4)"]:
+        assert needle in msg, needle
+
+
+def test_refuses_a_checkpoint_of_another_config(tiny_sd):
+    _, sd = tiny_sd
+    with pytest.raises(ConversionError, match="shape mismatches [1-9]"):
+        convert_state_dict(sd, config.tiny().replace(embed_dim=64))
+    with pytest.raises(ConversionError, match="layer 3 >= depth 3"):
+        convert_state_dict(sd, config.tiny().replace(depth=3, dpt_layers=(0, 1, 2, 2)))
+
+
+def test_track_head_keys_are_reported_not_dropped(tiny_sd):
+    cfg, sd = tiny_sd
+    _, report = convert_state_dict({**sd, "track_head.tracker.fmap_norm.weight": np.ones(128)}, cfg)
+    assert report.skipped == ["track_head.tracker.fmap_norm.weight"]
+
+
+def test_orbax_round_trip_restores_against_abstract_target(tmp_path, tiny_sd):
+    cfg, sd = tiny_sd
+    params, _ = convert_state_dict(sd, cfg)
+    save_checkpoint(tmp_path / "ckpt", params, cfg)
+    restored, cfg2 = load_checkpoint(tmp_path / "ckpt")
+    assert cfg2 == cfg
+    for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(restored)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert all(x.sharding.device_set == {jax.devices()[0]} for x in jax.tree_util.tree_leaves(restored))
+
+
+def test_pth_and_safetensors_files_load_to_the_same_params(tmp_path, tiny_sd):
+    torch = pytest.importorskip("torch")
+    from safetensors.numpy import save_file
+
+    cfg, sd = tiny_sd
+    torch.save({k: torch.from_numpy(v) for k, v in sd.items()}, tmp_path / "ckpt.pth")
+    save_file(sd, str(tmp_path / "ckpt.safetensors"))
+    a, _ = convert_state_dict(load_torch_state_dict(tmp_path / "ckpt.pth"), cfg)
+    b, _ = convert_state_dict(load_torch_state_dict(tmp_path / "ckpt.safetensors"), cfg)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    with pytest.raises(FileNotFoundError, match="checkpoint not found"):
+        load_torch_state_dict(tmp_path / "missing.pth")

@@ -1,0 +1,84 @@
+"""Streaming invariants that need no torch: one compilation per stream, stream == clip, bounded camera cache."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from evict3r_jax import cache, config, model, stream
+from goldens import rel_err
+from lively import lively_params
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = config.tiny()
+    return cfg, lively_params(cfg, seed=3)
+
+
+def frames(n, hw=(42, 56), seed=0):
+    return np.random.default_rng(seed).random((n, *hw, 3), dtype=np.float32)
+
+
+def test_step_compiles_once_over_8_frames(tiny):
+    cfg, params = tiny
+    step_fn = stream.make_step(cfg)
+    state = stream.init_state(cfg, (42, 56), capacity_frames=8)
+    for i, f in enumerate(frames(8)):
+        out, state = step_fn(params, state, jnp.asarray(f))
+        assert int(out["stats"]["frame_index"]) == i
+    assert step_fn._cache_size() == 1
+
+
+@pytest.mark.parametrize("camera_mode", ["per_iteration", "upstream"])
+def test_streaming_equals_clip_forward(tiny, camera_mode):
+    cfg, params = tiny
+    x = frames(4)
+    clip = model.forward(params, x[None], cfg=cfg)
+    outs = list(stream.run_stream(params, cfg, x, capacity_frames=4, camera_mode=camera_mode))
+    for key in ["depth", "depth_conf", "world_points", "world_points_conf"]:
+        assert rel_err(np.stack([o[key] for o in outs]), clip[key][0]) < 1e-4, key
+    pose = np.stack([o["pose_enc"] for o in outs])
+    if camera_mode == "per_iteration":
+        assert rel_err(pose, clip["pose_enc"][0]) < 1e-4
+    else:  # upstream's cross-iteration camera cache is a different function (spec C.5)
+        assert rel_err(pose, clip["pose_enc"][0]) > 1e-3
+
+
+def test_camera_cache_keeps_frame_0_and_drops_the_oldest(tiny):
+    cfg, params = tiny
+    step_fn = stream.make_step(cfg)
+    state = stream.init_state(cfg, (42, 56), capacity_frames=6, camera_capacity_frames=3)
+    dropped = []
+    for f in frames(6):
+        out, state = step_fn(params, state, jnp.asarray(f))
+        dropped.append(int(out["stats"]["camera_dropped_frame"]))
+        assert int(out["stats"]["camera_valid_tokens"]) <= 3 * cfg.camera_iterations
+    assert dropped == [-1, -1, -1, 1, 2, 3]
+    kept = sorted(set(np.asarray(state.camera.frame_id).tolist()))
+    assert kept == [0, 4, 5]
+
+
+def test_cache_layout_and_overflow_reported(tiny):
+    cfg, params = tiny
+    step_fn = stream.make_step(cfg)
+    state = stream.init_state(cfg, (42, 56), capacity_frames=2)
+    P = cfg.tokens_per_frame(42, 56)
+    assert state.kv.k.shape == (cfg.depth, cfg.num_heads, 2 * P, cfg.head_dim)
+    for f in frames(2):
+        out, state = step_fn(params, state, jnp.asarray(f))
+    assert not bool(out["stats"]["overflow"].any())
+    assert np.asarray(out["stats"]["valid_tokens"]).tolist() == [2 * P] * cfg.depth
+    out, _ = step_fn(params, state, jnp.asarray(frames(1)[0]))
+    assert bool(out["stats"]["overflow"].all())
+
+
+def test_run_stream_rejects_bad_frames(tiny):
+    cfg, params = tiny
+    mixed = [frames(1)[0], frames(1, hw=(56, 56))[0]]
+    with pytest.raises(ValueError, match="frame 1 has shape"):
+        list(stream.run_stream(params, cfg, mixed, capacity_frames=4))
+    with pytest.raises(ValueError, match="holds 1 frames"):
+        list(stream.run_stream(params, cfg, frames(2), capacity_frames=1))
+    with pytest.raises(ValueError, match="multiples of 14"):
+        cache.init_state(cfg, (40, 56), capacity_frames=2)
