@@ -17,6 +17,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from evict3r_jax import layers
 from evict3r_jax.config import ModelConfig
+from evict3r_jax.eviction import EvictionState
 
 CAMERA_MODES = ("upstream", "per_iteration")
 
@@ -55,33 +56,42 @@ class CameraCache:
 class StreamState:
     kv: KVCache
     camera: CameraCache
+    eviction: EvictionState
     step: Int[Array, ""]          # index of the next frame
 
 
-def init_state(cfg: ModelConfig, image_hw: tuple[int, int], capacity_frames: int,
-               camera_capacity_frames: int | None = None, dtype=jnp.float32) -> StreamState:
-    """An empty stream state. ``capacity_frames`` frames of tokens fit each layer (``C = frames * P``).
+def init_caches(cfg: ModelConfig, image_hw: tuple[int, int], capacity: int, camera_capacity_frames: int,
+                dtype=jnp.float32) -> tuple[KVCache, CameraCache]:
+    """Empty caches: ``capacity`` token slots per global layer, ``camera_capacity_frames`` frames of camera tokens.
 
-    The camera cache holds ``camera_capacity_frames`` frames (default: ``capacity_frames``, at least 2); past that the
-    oldest frame other than frame 0 is dropped (reported by the step as ``camera_dropped_frame``).
+    Past its capacity the camera cache drops the oldest frame other than frame 0 (reported by the step).
     """
-    if capacity_frames < 1:
-        raise ValueError(f"capacity_frames must be >= 1, got {capacity_frames}")
-    cam_frames = max(capacity_frames, 2) if camera_capacity_frames is None else camera_capacity_frames
-    if cam_frames < 2:
-        raise ValueError(f"camera_capacity_frames must be >= 2 (frame 0 plus the current), got {cam_frames}")
-    C = capacity_frames * cfg.tokens_per_frame(*image_hw)
-    L, H, Dh = cfg.depth, cfg.num_heads, cfg.head_dim
+    n = cfg.tokens_per_frame(*image_hw)
+    if capacity < n:
+        raise ValueError(f"cache capacity {capacity} tokens per layer cannot hold one frame of {n} tokens")
+    if camera_capacity_frames < 2:
+        raise ValueError(f"camera_capacity_frames must be >= 2 (frame 0 plus the current), "
+                         f"got {camera_capacity_frames}")
+    L, H, Dh, C = cfg.depth, cfg.num_heads, cfg.head_dim, capacity
     kv = KVCache(k=jnp.zeros((L, H, C, Dh), dtype), v=jnp.zeros((L, H, C, Dh), dtype),
                  valid=jnp.zeros((L, C), bool), frame_id=jnp.full((L, C), -1, jnp.int32),
                  token_id=jnp.full((L, C), -1, jnp.int32))
-    Cc = cam_frames * cfg.camera_iterations
+    Cc = camera_capacity_frames * cfg.camera_iterations
     D, Hc = cfg.camera_trunk_depth, cfg.camera_num_heads
     Dhc = 2 * cfg.embed_dim // Hc
     camera = CameraCache(k=jnp.zeros((D, Hc, Cc, Dhc), dtype), v=jnp.zeros((D, Hc, Cc, Dhc), dtype),
                          valid=jnp.zeros((Cc,), bool), frame_id=jnp.full((Cc,), -1, jnp.int32),
                          iteration=jnp.full((Cc,), -1, jnp.int32))
-    return StreamState(kv=kv, camera=camera, step=jnp.zeros((), jnp.int32))
+    return kv, camera
+
+
+def cache_bytes(state: "StreamState") -> dict[str, int]:
+    """Allocated bytes by part (static: the bound holds whatever the stream does)."""
+    size = lambda tree: sum(int(x.nbytes) for x in jax.tree_util.tree_leaves(tree))
+    kv = state.kv
+    return {"kv_keys_values": size((kv.k, kv.v)), "kv_metadata": size((kv.valid, kv.frame_id, kv.token_id)),
+            "eviction_scores": size((state.eviction.cum, state.eviction.exposure)),
+            "camera_cache": size(state.camera)}
 
 
 def free_slots(valid: Bool[Array, "C"], count: int) -> Int[Array, "count"]:
@@ -89,10 +99,15 @@ def free_slots(valid: Bool[Array, "C"], count: int) -> Int[Array, "count"]:
     return jnp.nonzero(~valid, size=count, fill_value=valid.shape[0])[0]
 
 
-def global_attention_over_cache(frame_index: Int[Array, ""]):
-    """The streaming global attention: write the frame's keys/values into free slots, attend over all slots."""
+def global_attention_over_cache(frame_index: Int[Array, ""], key_block: int, with_stats: bool):
+    """Streaming global attention: write the frame's keys/values into free slots, attend over all valid slots.
 
-    def core(q, k, v, layer, kv: KVCache):
+    The attention state is (cache, stats [L, C]); with ``with_stats`` each layer's row of ``stats`` receives
+    the per-key statistic of this step (``layers.blocked_attention``), computed blockwise and exactly.
+    """
+
+    def core(q, k, v, layer, state):
+        kv, stats = state
         n = q.shape[-2]
         slots = free_slots(kv.valid[layer], n)
         kv = KVCache(
@@ -102,9 +117,12 @@ def global_attention_over_cache(frame_index: Int[Array, ""]):
             frame_id=kv.frame_id.at[layer, slots].set(frame_index, mode="drop"),
             token_id=kv.token_id.at[layer, slots].set(jnp.arange(n, dtype=jnp.int32), mode="drop"),
         )
-        keys, values = kv.k[layer].astype(q.dtype), kv.v[layer].astype(q.dtype)
-        out = layers.attend(q[0], keys, values, kv.valid[layer][None, :])
-        return out[None], kv
+        capacity = kv.valid.shape[1]
+        out, totals = layers.blocked_attention(q[0], kv.k[layer].astype(q.dtype), kv.v[layer].astype(q.dtype),
+                                               kv.valid[layer], min(key_block, capacity), with_stats)
+        if with_stats:
+            stats = stats.at[layer].set(totals)
+        return out[None], (kv, stats)
 
     return core
 

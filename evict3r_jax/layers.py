@@ -162,3 +162,55 @@ def block(p: dict, x: Float[Array, "... n d"], *, num_heads: int, eps: float, co
 def frame_causal_allowed(frame_of_query: Int[Array, "m"], frame_of_key: Int[Array, "c"]) -> Array:
     """Upstream's clip mask: a query may see keys of its own and earlier frames."""
     return frame_of_key[None, :] <= frame_of_query[:, None]
+
+
+def blocked_attention(q: Float[Array, "h m d"], k: Float[Array, "h c d"], v: Float[Array, "h c d"],
+                      allowed: Array, block: int, with_key_totals: bool):
+    """Attention over a long key axis in blocks of ``block`` keys (online softmax), never holding [h, m, c].
+
+    ``allowed`` [c] marks usable keys. Returns (output [h, m, d], key totals [c] or None), where the key
+    total of key j is sum over queries of the head-mean softmax probability, sum_q mean_h p[h, q, j]: Evict3R's
+    per-key statistic. It comes from a second blocked pass with the per-row log-sum-exp, exp(s - lse), which is
+    exactly the softmax, so the statistic costs no materialised attention matrix either.
+    """
+    h, m, d = q.shape
+    c = k.shape[1]
+    if c % block:
+        raise ValueError(f"key count {c} is not a multiple of the key block {block}")
+    nb = c // block
+    kb = jnp.moveaxis(k.reshape(h, nb, block, d), 1, 0)
+    vb = jnp.moveaxis(v.reshape(h, nb, block, d), 1, 0)
+    ab = allowed.reshape(nb, block)
+    scale = d ** -0.5
+
+    def logits(kblk, ablk):
+        s = jnp.einsum("hmd,hcd->hmc", q, kblk).astype(jnp.float32) * scale
+        return jnp.where(ablk[None, None, :], s, MASK_VALUE)
+
+    def online(carry, xs):
+        mx, denom, acc = carry
+        kblk, vblk, ablk = xs
+        s = logits(kblk, ablk)
+        mx_new = jnp.maximum(mx, s.max(-1))
+        p = jnp.where(ablk[None, None, :], jnp.exp(s - mx_new[..., None]), 0.0)
+        corr = jnp.exp(mx - mx_new)
+        denom = denom * corr + p.sum(-1)
+        acc = acc * corr[..., None] + jnp.einsum("hmc,hcd->hmd", p.astype(vblk.dtype), vblk).astype(jnp.float32)
+        return (mx_new, denom, acc), None
+
+    init = (jnp.full((h, m), MASK_VALUE, jnp.float32), jnp.zeros((h, m), jnp.float32),
+            jnp.zeros((h, m, d), jnp.float32))
+    (mx, denom, acc), _ = jax.lax.scan(online, init, (kb, vb, ab))
+    denom = jnp.maximum(denom, jnp.finfo(jnp.float32).tiny)  # no valid key at all: output 0, not NaN
+    out = (acc / denom[..., None]).astype(q.dtype)
+    if not with_key_totals:
+        return out, None
+    lse = mx + jnp.log(denom)
+
+    def totals(_, xs):
+        kblk, ablk = xs
+        p = jnp.where(ablk[None, None, :], jnp.exp(logits(kblk, ablk) - lse[..., None]), 0.0)
+        return None, p.mean(0).sum(0)
+
+    _, tot = jax.lax.scan(totals, None, (kb, ab))
+    return out, tot.reshape(c)

@@ -51,3 +51,15 @@ def rel_err(ours, theirs) -> float:
     """max|ours - theirs| / max|theirs|: the parity measure of the issue."""
     ours, theirs = np.asarray(ours, np.float64), np.asarray(theirs, np.float64)
     return float(np.abs(ours - theirs).max() / max(np.abs(theirs).max(), 1e-30))
+
+
+def load_evict3r():
+    """The official-Evict3R goldens (tests/golden/evict3r/README.md): (cfg, state dict, arrays, metadata)."""
+    folder = os.path.join(GOLDEN_DIR, "evict3r")
+    with open(os.path.join(folder, "ev_tiny.json")) as f:
+        meta = json.load(f)
+    arrays = dict(np.load(os.path.join(folder, "ev_tiny.npz")))
+    sd = {k[3:]: v for k, v in arrays.items() if k.startswith("sd/")}
+    kwargs = {"aggregator": meta["aggregator_kwargs"], "camera_head": meta["camera_head_kwargs"],
+              "depth_head": meta["depth_head_kwargs"]}
+    return config_from_upstream_kwargs(kwargs), sd, arrays, meta

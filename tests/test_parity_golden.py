@@ -55,18 +55,11 @@ def test_streaming_aggregator_layers_match_upstream():
     cfg, params, g = converted("tiny_dino")
     frames = goldens.images_hwc(g)[0]
     state = stream.init_state(cfg, frames.shape[1:3], capacity_frames=len(frames))
-    from evict3r_jax import aggregator, cache
-    import jax.numpy as jnp
-
+    step_fn = stream.make_step(cfg, collect=tuple(range(cfg.depth)))
     for t, frame in enumerate(frames):
-        tokens = aggregator.embed_frames(params["aggregator"], cfg, jnp.asarray(frame)[None], jnp.asarray([t == 0]))
-        layer_out, kv = aggregator.run_blocks(params["aggregator"], cfg, tokens[None],
-                                              aggregator.token_positions(cfg, *frame.shape[:2]),
-                                              cache.global_attention_over_cache(jnp.int32(t)), state.kv,
-                                              tuple(range(cfg.depth)))
-        state = cache.StreamState(kv=kv, camera=state.camera, step=state.step + 1)
+        out, state = step_fn(params, state, frame)
         for layer in range(cfg.depth):
-            assert goldens.rel_err(layer_out[layer, 0, 0], g[f"stream/agg/{layer}"][t]) <= TOL
+            assert goldens.rel_err(out["layers"][layer], g[f"stream/agg/{layer}"][t]) <= TOL
 
 
 def test_upstream_stream_camera_differs_from_clip_but_per_iteration_mode_matches_clip():

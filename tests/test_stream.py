@@ -78,7 +78,7 @@ def test_run_stream_rejects_bad_frames(tiny):
     mixed = [frames(1)[0], frames(1, hw=(56, 56))[0]]
     with pytest.raises(ValueError, match="frame 1 has shape"):
         list(stream.run_stream(params, cfg, mixed, capacity_frames=4))
-    with pytest.raises(ValueError, match="holds 1 frames"):
+    with pytest.raises(ValueError, match="evicts nothing"):
         list(stream.run_stream(params, cfg, frames(2), capacity_frames=1))
     with pytest.raises(ValueError, match="multiples of 14"):
-        cache.init_state(cfg, (40, 56), capacity_frames=2)
+        stream.init_state(cfg, (40, 56), capacity_frames=2)
