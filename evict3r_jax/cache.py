@@ -9,11 +9,12 @@ re-normalising and re-rotating every cached key at every step.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
+
+from evict3r_jax.trees import pytree_dataclass
 
 from evict3r_jax import layers
 from evict3r_jax.config import ModelConfig
@@ -22,13 +23,8 @@ from evict3r_jax.eviction import EvictionState
 CAMERA_MODES = ("upstream", "per_iteration")
 
 
-def _pytree(cls):
-    fields = [f.name for f in dataclasses.fields(cls)]
-    return jax.tree_util.register_dataclass(cls, data_fields=fields, meta_fields=[])
 
-
-@_pytree
-@dataclass
+@pytree_dataclass
 class KVCache:
     """Global-attention cache of every aggregator layer (L = depth, C = capacity in tokens)."""
 
@@ -39,8 +35,7 @@ class KVCache:
     token_id: Int[Array, "L C"]   # index of the token within its frame (0 = camera token)
 
 
-@_pytree
-@dataclass
+@pytree_dataclass
 class CameraCache:
     """Camera-trunk cache: one token per refinement iteration per frame, per trunk block (D blocks)."""
 
@@ -51,8 +46,7 @@ class CameraCache:
     iteration: Int[Array, "Cc"]
 
 
-@_pytree
-@dataclass
+@pytree_dataclass
 class StreamState:
     kv: KVCache
     camera: CameraCache

@@ -19,23 +19,19 @@ else is left), class 0 ordinary. Ties in priority evict the older token first.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from evict3r_jax.trees import pytree_dataclass
+
 NO_LIMIT = jnp.iinfo(jnp.int32).max // 2
 
 
-def _pytree(cls):
-    fields = [f.name for f in dataclasses.fields(cls)]
-    return jax.tree_util.register_dataclass(cls, data_fields=fields, meta_fields=[])
 
-
-@_pytree
-@dataclass
+@pytree_dataclass
 class EvictionState:
     """Per-slot scores and the traced policy settings of one stream.
 

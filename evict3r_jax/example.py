@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from evict3r_jax import geometry
 from evict3r_jax import io as eio
 
 logger = logging.getLogger(__name__)
@@ -103,7 +104,7 @@ def example_intrinsics(size: tuple[int, int] = DEFAULT_SIZE) -> np.ndarray:
     """float64 [3, 3] pinhole with the example's horizontal field of view and cx = W/2, cy = H/2."""
     width, height = size
     focal = (width / 2) / np.tan(np.radians(HORIZONTAL_FOV_DEGREES) / 2)
-    return np.array([[focal, 0.0, width / 2], [0.0, focal, height / 2], [0.0, 0.0, 1.0]])
+    return geometry.intrinsic_matrix(focal, focal, width / 2, height / 2)
 
 
 def look_rotation(forward: np.ndarray) -> np.ndarray:
@@ -227,29 +228,18 @@ def surface_color(face: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------------
 
 
-def camera_rays(intrinsic: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """float64 [H, W, 3] camera-space ray through each pixel, scaled to z = 1 (so the ray parameter at a
-    hit is the z-depth itself). Pixel (row v, column u) is at (u, v)."""
-    width, height = size
-    u = (np.arange(width, dtype=np.float64) - intrinsic[0, 2]) / intrinsic[0, 0]
-    v = (np.arange(height, dtype=np.float64) - intrinsic[1, 2]) / intrinsic[1, 1]
-    rays = np.ones((height, width, 3))
-    rays[..., 0] = u[None, :]
-    rays[..., 1] = v[:, None]
-    return rays
-
-
 def render_view(
     room_from_camera: np.ndarray, intrinsic: np.ndarray, size: tuple[int, int], rays_camera: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Ray-cast the room from one camera.
 
     room_from_camera: [4, 4] pose (camera inside the room); intrinsic: [3, 3]; size: (width, height);
-    rays_camera: optional precomputed camera_rays(intrinsic, size), shared by all frames.
+    rays_camera: optional precomputed geometry.image_rays(intrinsic, (H, W)) (z = 1, so the ray parameter at
+    a hit is the z-depth itself), shared by all frames.
     Returns (image float32 [H, W, 3] in [0, 1], z-depth float64 [H, W]).
     """
     if rays_camera is None:
-        rays_camera = camera_rays(intrinsic, size)
+        rays_camera = geometry.image_rays(np.asarray(intrinsic, dtype=np.float64), size[::-1])
     rays = rays_camera @ room_from_camera[:3, :3].T  # [H, W, 3] in room axes, still z-depth scaled
     origin = room_from_camera[:3, 3]
     # Inside a box, a ray leaves through the plane it heads towards on each axis; the nearest one wins.
@@ -287,7 +277,7 @@ def make_example(
     room_poses = [camera_pose_in_room(index, degrees_per_frame) for index in range(n_frames)]
     # Express everything in the first camera's frame: world_from_room = inverse(room_from_camera_0).
     world_from_room = np.linalg.inv(room_poses[0])
-    rays_camera = camera_rays(intrinsic, (width, height))
+    rays_camera = geometry.image_rays(intrinsic, (height, width))
     images, depths, extrinsics = [], [], []
     for room_from_camera in room_poses:
         image, depth = render_view(room_from_camera, intrinsic, (width, height), rays_camera)

@@ -1,4 +1,4 @@
-"""Camera geometry: the absT_quaR_FoV pose encoding, rotations, unprojection.
+"""Camera geometry: the absT_quaR_FoV pose encoding, rotations, camera inversion, pixel rays, unprojection.
 
 Conventions (upstream ``utils/pose_enc.py``): extrinsics are camera-from-world [R | t] (OpenCV axes: x right,
 y down, z forward); quaternions are xyzw (scalar last); intrinsics put the principal point at the image centre.
@@ -50,12 +50,17 @@ def mat_to_quat(m: Float[Array, "... 3 3"]) -> Float[Array, "... 4"]:
     return xp.where(xyzw[..., 3:4] < 0, -xyzw, xyzw)
 
 
+def pose_encoding_to_extrinsic(enc: Float[Array, "... 9"]) -> Float[Array, "... 3 4"]:
+    """pose_enc -> camera-from-world extrinsic [..., 3, 4] (the field-of-view entries are not used)."""
+    xp = _xp(enc)
+    return xp.concatenate([quat_to_mat(enc[..., 3:7]), enc[..., :3, None]], -1)
+
+
 def pose_encoding_to_extri_intri(enc: Float[Array, "... 9"], image_hw: tuple[int, int]):
     """pose_enc -> (camera-from-world extrinsic [..., 3, 4], intrinsic [..., 3, 3]) in pixels."""
     xp = _xp(enc)
     H, W = image_hw
-    R = quat_to_mat(enc[..., 3:7])
-    extrinsic = xp.concatenate([R, enc[..., :3, None]], -1)
+    extrinsic = pose_encoding_to_extrinsic(enc)
     fy = (H / 2.0) / xp.tan(enc[..., 7] / 2.0)
     fx = (W / 2.0) / xp.tan(enc[..., 8] / 2.0)
     zero, one = xp.zeros_like(fx), xp.ones_like(fx)
@@ -74,7 +79,8 @@ def extri_intri_to_pose_encoding(extrinsic: Float[Array, "... 3 4"], intrinsic: 
 
 
 def camera_to_world(extrinsic: Float[Array, "... 3 4"]) -> Float[Array, "... 4 4"]:
-    """Invert a camera-from-world [R | t] into a 4x4 camera-to-world matrix."""
+    """Invert a camera-from-world [R | t] ([..., 3, 4] or [..., 4, 4]) into a 4x4 camera-to-world matrix
+    (closed form [R^T | -R^T t])."""
     xp = _xp(extrinsic)
     R, t = extrinsic[..., :3, :3], extrinsic[..., :3, 3]
     Rt = xp.swapaxes(R, -1, -2)
@@ -83,14 +89,43 @@ def camera_to_world(extrinsic: Float[Array, "... 3 4"]) -> Float[Array, "... 4 4
     return xp.concatenate([top, bottom], -2)
 
 
+def transform_points(pose: Float[Array, "r 4"], points: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
+    """R p + t for one rigid pose [R | t] ([3, 4] or [4, 4]) and points [..., 3]."""
+    return points @ pose[:3, :3].T + pose[:3, 3]
+
+
+def intrinsic_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """float64 [3, 3] pinhole intrinsics without skew."""
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def pixel_rays(intrinsic: Float[Array, "3 3"], u: Float[Array, "..."], v: Float[Array, "..."]) -> Float[Array, "... 3"]:
+    """Camera-frame rays scaled to z = 1 through image points (u, v) (broadcast together), so a ray times a
+    z-depth is the camera-frame point.
+
+    Pixel convention, the one of every caller (upstream's ``depth_to_cam_coords_points``, dust3r's
+    ``depthmap_to_absolute_camera_coordinates``, the example and fake-dataset renderers): the pixel in row v
+    and column u has its centre at image coordinates (u, v), i.e. integer pixel centres (``np.arange`` grids).
+    """
+    xp = _xp(u)
+    x = (u - intrinsic[0, 2]) / intrinsic[0, 0]
+    y = (v - intrinsic[1, 2]) / intrinsic[1, 1]
+    return xp.stack([x, y, xp.ones_like(x)], -1)
+
+
+def image_rays(intrinsic: Float[Array, "3 3"], image_hw: tuple[int, int], dtype=None) -> Float[Array, "h w 3"]:
+    """pixel_rays through every pixel of an image of image_hw = (H, W): [H, W, 3], in ``dtype`` (default:
+    the intrinsic's)."""
+    xp = _xp(intrinsic)
+    dtype = intrinsic.dtype if dtype is None else dtype
+    h, w = image_hw
+    v, u = xp.meshgrid(xp.arange(h, dtype=dtype), xp.arange(w, dtype=dtype), indexing="ij")
+    return pixel_rays(intrinsic, u, v)
+
+
 def unproject_depth(depth: Float[Array, "h w"], extrinsic: Float[Array, "3 4"],
                     intrinsic: Float[Array, "3 3"]) -> Float[Array, "h w 3"]:
-    """World points of a depth map (pixel centres at integer coordinates, as upstream's unprojection)."""
-    xp = _xp(depth)
-    h, w = depth.shape
-    v, u = xp.meshgrid(xp.arange(h, dtype=depth.dtype), xp.arange(w, dtype=depth.dtype), indexing="ij")
-    x = (u - intrinsic[0, 2]) / intrinsic[0, 0] * depth
-    y = (v - intrinsic[1, 2]) / intrinsic[1, 1] * depth
-    cam = xp.stack([x, y, depth], -1)
-    c2w = camera_to_world(extrinsic)
-    return cam @ xp.swapaxes(c2w[:3, :3], 0, 1) + c2w[:3, 3]
+    """World points of a z-depth map given the camera-from-world extrinsic (integer pixel centres, see
+    pixel_rays; as upstream's unprojection)."""
+    camera_points = image_rays(intrinsic, depth.shape, depth.dtype) * depth[..., None]
+    return transform_points(camera_to_world(extrinsic), camera_points)

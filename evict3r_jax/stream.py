@@ -156,7 +156,7 @@ def step(params: dict, state: cache.StreamState, frame: Float[Array, "h w 3"], *
     return outputs, cache.StreamState(kv=kv, camera=cam, eviction=ev, step=t + 1)
 
 
-def make_step(cfg: ModelConfig, policy: str = "none", camera_mode: str = "upstream",
+def make_step(cfg: ModelConfig, *, policy: str = "none", camera_mode: str = "upstream",
               key_block: int = DEFAULT_KEY_BLOCK, collect: tuple[int, ...] | None = None):
     """The jitted step for a config and policy, with the state donated (updated in place)."""
     fn = functools.partial(step, cfg=cfg, policy=policy, camera_mode=camera_mode, key_block=key_block,
@@ -171,7 +171,7 @@ def run_stream(params: dict, cfg: ModelConfig, frames: Iterable[Array], capacity
     Raises ``ValueError`` on a frame whose size differs from the first one's, and, for ``policy="none"``,
     before the frame that would overflow the cache.
     """
-    state, step_fn, size = None, make_step(cfg, policy, camera_mode), None
+    state, step_fn, size = None, make_step(cfg, policy=policy, camera_mode=camera_mode), None
     for i, frame in enumerate(frames):
         frame = jnp.asarray(frame, jnp.float32)
         if size is None:

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from evict3r_jax import example
+from evict3r_jax import example, geometry
 from evict3r_jax import io as eio
 
 SMALL = (112, 84)  # multiples of 14, 4:3 like the default 518x392
@@ -71,7 +71,8 @@ def test_depth_and_cameras_agree_across_frames(sequence):
     camera0 = np.stack([(u - k[0, 2]) / k[0, 0] * depth0, (v - k[1, 2]) / k[1, 1] * depth0, depth0], axis=-1)
     r0, t0 = sequence.extrinsics[0, :, :3].astype(np.float64), sequence.extrinsics[0, :, 3].astype(np.float64)
     world = (camera0 - t0) @ r0  # x_world = R^T (x_cam - t)
-    np.testing.assert_allclose(world, eio.depth_to_world_points(depth0, sequence.extrinsics[0], k), atol=1e-5)
+    unprojected = geometry.unproject_depth(depth0, sequence.extrinsics[0].astype(np.float64), k)
+    np.testing.assert_allclose(world, unprojected, atol=1e-5)
 
     r1, t1 = sequence.extrinsics[1, :, :3].astype(np.float64), sequence.extrinsics[1, :, 3].astype(np.float64)
     camera1 = world @ r1.T + t1

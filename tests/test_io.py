@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
+from scipy.spatial.transform import Rotation
 
 from evict3r_jax import io as eio
 
@@ -48,14 +49,6 @@ def write_video(path: Path, n_frames: int, size=(64, 48)) -> None:
                 container.mux(packet)
         for packet in stream.encode():
             container.mux(packet)
-
-
-def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-    q = q * np.sign(np.diag(r))
-    if np.linalg.det(q) < 0:
-        q[:, 0] *= -1
-    return q
 
 
 def reference_preprocess(image: Image.Image, mode: str, target: int = 518) -> np.ndarray:
@@ -139,7 +132,8 @@ def test_iter_frames_is_lazy_with_stride_and_max(tmp_path, monkeypatch):
     save_frames(tmp_path, [f"f{i}.png" for i in range(6)])
     loaded = []
     real_load = eio.load_image
-    monkeypatch.setattr(eio, "load_image", lambda p: (loaded.append(p.name), real_load(p))[1])
+    # Patched where the frame sources look it up.
+    monkeypatch.setattr(eio.inputs, "load_image", lambda p: (loaded.append(p.name), real_load(p))[1])
     frames = eio.iter_frames(tmp_path, target=56, stride=2, max_frames=2)
     assert loaded == []  # nothing decoded before the first next()
     first = next(frames)
@@ -467,34 +461,40 @@ def test_merge_point_cloud_from_npz(tmp_path):
     assert len(eio.read_ply(ply)[0]) == 14 * 28
 
 
-def test_quaternion_round_trip_including_half_turns():
-    rng = np.random.default_rng(0)
-    rotations = [random_rotation(rng) for _ in range(20)]
-    rotations += [np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0]), np.eye(3)]
-    rotations = np.array(rotations)
-    quaternions = eio.quaternion_from_matrix(rotations)
-    assert np.all(quaternions[:, 3] >= 0)
-    np.testing.assert_allclose(np.linalg.norm(quaternions, axis=-1), 1.0, atol=1e-12)
-    np.testing.assert_allclose(eio.matrix_from_quaternion(quaternions), rotations, atol=1e-12)
-    # The spec's quat_to_mat (B.12) handles non-unit quaternions: scaling must not change the matrix.
-    np.testing.assert_allclose(eio.matrix_from_quaternion(3.0 * quaternions), rotations, atol=1e-12)
-
-
 def test_tum_round_trip_to_extrinsics(tmp_path):
     rng = np.random.default_rng(1)
-    extrinsics = np.array(
-        [np.concatenate([random_rotation(rng), rng.normal(size=(3, 1))], axis=1) for _ in range(6)]
-    ).astype(np.float32)
-    path = eio.write_tum(tmp_path / "trajectory.txt", extrinsics, timestamps=np.arange(6) * 0.1)
+    # Random rotations plus the half turns, where the quaternion's w is 0 (the conversion's hard cases).
+    rotations = np.concatenate([
+        Rotation.random(6, random_state=1).as_matrix(),
+        [np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0]), np.eye(3)],
+    ])
+    extrinsics = np.concatenate([rotations, rng.normal(size=(10, 3, 1))], axis=2).astype(np.float32)
+    path = eio.write_tum(tmp_path / "trajectory.txt", extrinsics, timestamps=np.arange(10) * 0.1)
     lines = [line for line in path.read_text().splitlines() if not line.startswith("#")]
-    assert len(lines) == 6 and all(len(line.split()) == 8 for line in lines)
+    assert len(lines) == 10 and all(len(line.split()) == 8 for line in lines)
+    quaternions = np.array([line.split()[4:] for line in lines], dtype=np.float64)
+    np.testing.assert_allclose(np.linalg.norm(quaternions, axis=-1), 1.0, atol=1e-8)  # unit, despite float32
+    assert np.all(quaternions[:, 3] >= 0)
     timestamps, cam_to_world = eio.read_tum(path)
-    np.testing.assert_allclose(timestamps, np.arange(6) * 0.1)
+    np.testing.assert_allclose(timestamps, np.arange(10) * 0.1)
     # TUM holds camera-to-world: its translation is the camera centre -R^T t.
     centres = -np.einsum("nji,nj->ni", extrinsics[:, :, :3], extrinsics[:, :, 3])
     np.testing.assert_allclose(cam_to_world[:, :3, 3], centres, atol=1e-6)
     back = np.linalg.inv(cam_to_world)[:, :3, :4]
     np.testing.assert_allclose(back, extrinsics, atol=1e-6)
+
+
+def test_tum_reader_comments_separators_and_columns(tmp_path):
+    path = tmp_path / "traj.txt"
+    # A non-unit quaternion (0, 0, 3, 0) is a half turn about z, as the model's unnormalised output would be.
+    path.write_text("# timestamp tx ty tz qx qy qz qw\n1.0 1 2 3 0 0 0 1\n\n2.0,1,2,3,0,0,3,0\n")
+    timestamps, cam_to_world = eio.read_tum(path)
+    np.testing.assert_array_equal(timestamps, [1.0, 2.0])
+    np.testing.assert_allclose(cam_to_world[1, :3, :3], np.diag([-1.0, -1.0, 1.0]), atol=1e-12)
+    np.testing.assert_array_equal(cam_to_world[:, :3, 3], [[1, 2, 3], [1, 2, 3]])
+    path.write_text("1.0 1 2 3\n")
+    with pytest.raises(ValueError, match="traj.txt:1: expected 8 columns"):
+        eio.read_tum(path)
 
 
 def test_intrinsics_json_round_trip(tmp_path):
@@ -524,11 +524,3 @@ def test_glb_with_points_and_frusta(tmp_path):
     assert segments.shape == (8, 2, 3)
     np.testing.assert_allclose(segments[0, 0], [0.5, 0, 0])  # the centre of camera 1 (t = -0.5)
     np.testing.assert_allclose(segments[:4, 1, 2], 1.0)  # corners at depth 1
-
-
-def test_depth_to_world_points_identity_camera():
-    depth = np.full((3, 4), 2.0)
-    intrinsic = np.array([[2.0, 0, 2], [0, 2.0, 1.5], [0, 0, 1]])
-    points = eio.depth_to_world_points(depth, np.eye(4)[:3], intrinsic)
-    np.testing.assert_allclose(points[0, 0], [(0 - 2) / 2 * 2, (0 - 1.5) / 2 * 2, 2])
-    np.testing.assert_allclose(points[..., 2], 2.0)

@@ -6,8 +6,9 @@
 - :mod:`~evict3r_jax.eval.datasets`: readers for the on-disk layouts, sampling and input sizes.
 - :mod:`~evict3r_jax.eval.fake_data`: tiny fake trees in those layouts with known ground truth.
 
-All of it is numpy/scipy/Pillow; no JAX. ``shared/reference/eval_protocol.md`` in the project's
-steering repo records the upstream behaviour each function follows.
+All of it works on numpy arrays (numpy/scipy/Pillow); camera geometry (quaternions, pose inversion,
+unprojection) is :mod:`evict3r_jax.geometry`'s, used through its numpy path. ``shared/reference/eval_protocol.md``
+in the project's steering repo records the upstream behaviour each function follows.
 """
 
 from evict3r_jax.eval.depth_metrics import (

@@ -34,9 +34,9 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageOps
-from scipy.spatial.transform import Rotation
 
-from evict3r_jax.eval.pose_metrics import cam_to_world_from_world_to_cam
+from evict3r_jax import geometry
+from evict3r_jax.io import read_tum
 
 # Folder names under a common data root, as the upstream scripts expect them (``../data/eval/<dir>``).
 DATASET_DIRS = {
@@ -147,29 +147,6 @@ def read_sintel_camera(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if values.size != 21:
         raise ValueError(f"{path}: truncated .cam file")
     return values[:9].reshape(3, 3), values[9:].reshape(3, 4)
-
-
-def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """A TUM trajectory file, rows ``t tx ty tz qx qy qz qw`` ('#' comments skipped).
-
-    Returns:
-        (timestamps (N,) float64, cam_to_world (N, 4, 4)).
-    """
-    rows = []
-    for line in Path(path).read_text().splitlines():
-        fields = line.replace(",", " ").split()
-        if not fields or fields[0].startswith("#"):
-            continue
-        if len(fields) != 8:
-            raise ValueError(f"{path}: expected 8 columns, got {len(fields)} in {line!r}")
-        rows.append([float(field) for field in fields])
-    if not rows:
-        raise ValueError(f"{path}: no pose in trajectory file")
-    table = np.array(rows)
-    cam_to_world = np.tile(np.eye(4), (len(table), 1, 1))
-    cam_to_world[:, :3, :3] = Rotation.from_quat(table[:, 4:8]).as_matrix()
-    cam_to_world[:, :3, 3] = table[:, 1:4]
-    return table[:, 0], cam_to_world
 
 
 # ---------------------------------------------------------------------------------------------
@@ -300,7 +277,7 @@ def load_sintel_pose_sequence(root: Path, name: str) -> PoseSequence:
     _pair_by_stem(images, cameras, f"Sintel {name}")
     world_to_cam = np.stack([read_sintel_camera(path)[1] for path in cameras])
     timestamps = np.array([float(path.stem.split("_")[-1]) for path in cameras])
-    return PoseSequence(name, tuple(images), cam_to_world_from_world_to_cam(world_to_cam), timestamps)
+    return PoseSequence(name, tuple(images), geometry.camera_to_world(world_to_cam), timestamps)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -347,7 +324,7 @@ def load_tum_pose_sequence(root: Path, name: str) -> PoseSequence:
     folder = Path(root) / name
     images = _files_with_suffix(folder / "rgb_90", ".png", "TUM images")
     _require([folder / "groundtruth_90.txt"], "TUM ground truth")
-    timestamps, cam_to_world = read_tum_trajectory(folder / "groundtruth_90.txt")
+    timestamps, cam_to_world = read_tum(folder / "groundtruth_90.txt")
     if len(timestamps) != len(images):
         raise DatasetLayoutError(
             f"TUM {name}: {len(images)} images in rgb_90 but {len(timestamps)} poses in groundtruth_90.txt"
@@ -458,33 +435,6 @@ def crop_resize_recon_view(
     return _crop(rgb, depth, intrinsics, (left, top, left + resolution[0], top + resolution[1]))
 
 
-def depth_to_world_points(
-    depth: np.ndarray, intrinsics: np.ndarray, cam_to_world: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Unproject a depth map (dust3r ``depthmap_to_absolute_camera_coordinates``).
-
-    Args:
-        depth: (H, W) depth, 0 where invalid.
-        intrinsics: (3, 3) intrinsics (pixel centres at integer coordinates).
-        cam_to_world: (4, 4) pose.
-    Returns:
-        (points (H, W, 3) float64 world coordinates, valid (H, W) bool: depth > 0 and finite).
-    """
-    height, width = depth.shape
-    u, v = np.meshgrid(np.arange(width), np.arange(height))
-    z = depth.astype(np.float64)
-    camera_points = np.stack(
-        [(u - intrinsics[0, 2]) * z / intrinsics[0, 0], (v - intrinsics[1, 2]) * z / intrinsics[1, 1], z],
-        axis=-1,
-    )
-    world_points = camera_points @ cam_to_world[:3, :3].T + cam_to_world[:3, 3]
-    return world_points, (depth > 0) & np.isfinite(world_points).all(axis=-1)
-
-
-def _fixed_intrinsics(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float32)
-
-
 def _recon_depth_from_millimetres(raw: np.ndarray) -> np.ndarray:
     # Both loaders: mm -> m, then drop depths beyond 10 m (e.g. SimpleRecon's surviving 65535s)
     # and below 1 mm.
@@ -499,7 +449,10 @@ def _recon_view(rgb: Image.Image, depth: np.ndarray, intrinsics: np.ndarray, cam
         # Upstream resizes RGB to the depth size with cv2's bilinear; the datasets ship equal sizes.
         rgb = rgb.resize((depth.shape[1], depth.shape[0]), Image.Resampling.BILINEAR)
     rgb, depth, intrinsics = crop_resize_recon_view(rgb, depth, intrinsics, resolution)
-    points, valid = depth_to_world_points(depth, intrinsics, cam_to_world)
+    # dust3r's depthmap_to_absolute_camera_coordinates: integer pixel centres, as geometry.pixel_rays.
+    camera_points = geometry.image_rays(intrinsics, depth.shape, np.float64) * depth[..., None]
+    points = geometry.transform_points(cam_to_world, camera_points)
+    valid = (depth > 0) & np.isfinite(points).all(axis=-1)
     image = np.asarray(rgb, dtype=np.float32) / 255.0
     return image, depth, intrinsics, points, valid
 
@@ -548,7 +501,7 @@ def load_7scenes_sequence(
         pose = np.loadtxt(folder / f"frame-{frame_id}.pose.txt").reshape(4, 4)
         views.append(_recon_view(read_rgb(folder / f"frame-{frame_id}.color.png"),
                                  _recon_depth_from_millimetres(raw),
-                                 _fixed_intrinsics(*SEVEN_SCENES_INTRINSICS), pose, resolution))
+                                 geometry.intrinsic_matrix(*SEVEN_SCENES_INTRINSICS), pose, resolution))
         poses.append(pose)
     return _stack_recon_sequence(name, frame_ids, views, poses)
 
@@ -605,7 +558,7 @@ def load_nrgbd_sequence(
     views = [
         _recon_view(read_rgb(folder / "images" / f"img{i}.png"),
                     _recon_depth_from_millimetres(read_uint16_png(folder / "depth" / f"depth{i}.png")),
-                    _fixed_intrinsics(*NRGBD_INTRINSICS), all_poses[i], resolution)
+                    geometry.intrinsic_matrix(*NRGBD_INTRINSICS), all_poses[i], resolution)
         for i in indices
     ]
     return _stack_recon_sequence(name, [str(i) for i in indices], views, [all_poses[i] for i in indices])

@@ -20,6 +20,7 @@ import numpy as np
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
+from evict3r_jax import geometry
 from evict3r_jax.eval.datasets import (
     DATASET_DIRS,
     KITTI_SUBDIR,
@@ -72,11 +73,7 @@ def render_room(cam_to_world: np.ndarray, intrinsics: np.ndarray, width: int, he
     Returns:
         (depth (H, W) float64 camera-frame z, world_points (H, W, 3) float64 hit points).
     """
-    u, v = np.meshgrid(np.arange(width), np.arange(height))
-    rays_camera = np.stack(
-        [(u - intrinsics[0, 2]) / intrinsics[0, 0], (v - intrinsics[1, 2]) / intrinsics[1, 1], np.ones_like(u, float)],
-        axis=-1,
-    )
+    rays_camera = geometry.image_rays(np.asarray(intrinsics, dtype=np.float64), (height, width))
     rays_world = rays_camera @ cam_to_world[:3, :3].T
     centre = cam_to_world[:3, 3]
     with np.errstate(divide="ignore"):
@@ -96,11 +93,7 @@ def room_texture(world_points: np.ndarray) -> np.ndarray:
 
 def _intrinsics_for(width: int, height: int, focal_factor: float = 0.9) -> np.ndarray:
     focal = focal_factor * width
-    return np.array([[focal, 0.0, width / 2.0], [0.0, focal, height / 2.0], [0.0, 0.0, 1.0]])
-
-
-def _fixed_intrinsics(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return geometry.intrinsic_matrix(focal, focal, width / 2.0, height / 2.0)
 
 
 def _render_sequence(poses: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int]):
@@ -146,7 +139,7 @@ def write_fake_7scenes(root: Path, num_frames: int = 5) -> dict[str, FakeSequenc
     """
     root = Path(root)
     splits = {"chess": ([1], [3]), "stairs": ([2], [1, 4])}
-    intrinsics = _fixed_intrinsics(*SEVEN_SCENES_INTRINSICS)
+    intrinsics = geometry.intrinsic_matrix(*SEVEN_SCENES_INTRINSICS)
     sequences = {}
     for scene_index, (scene, (train, test)) in enumerate(splits.items()):
         (root / scene).mkdir(parents=True, exist_ok=True)
@@ -175,7 +168,7 @@ def write_fake_nrgbd(root: Path, num_frames: int = 6) -> dict[str, FakeSequence]
     Poses are written in OpenGL axes (4 lines each), as the dataset ships them.
     """
     root = Path(root)
-    intrinsics = _fixed_intrinsics(*NRGBD_INTRINSICS)
+    intrinsics = geometry.intrinsic_matrix(*NRGBD_INTRINSICS)
     sequences = {}
     for scene_index, scene in enumerate(("kitchen", "whiteroom")):
         poses = camera_path(num_frames, phase=1.1 * scene_index)

@@ -21,6 +21,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from evict3r_jax import geometry
+
 
 class DegenerateAlignmentError(ValueError):
     """Umeyama alignment is impossible (evo: "Degenerate covariance rank").
@@ -29,62 +31,21 @@ class DegenerateAlignmentError(ValueError):
     """
 
 
-def rotation_from_quaternion_xyzw(quat_xyzw: np.ndarray) -> np.ndarray:
-    """Rotation matrices from scalar-last quaternions, as VGGT/StreamVGGT's ``quat_to_mat``.
-
-    The ``2 / |q|^2`` factor makes the result a proper rotation for any non-zero quaternion,
-    so the model's unnormalised output needs no explicit normalisation.
-
-    Args:
-        quat_xyzw: (..., 4) quaternions (x, y, z, w).
-    Returns:
-        (..., 3, 3) rotation matrices.
-    """
-    quat_xyzw = np.asarray(quat_xyzw, dtype=np.float64)
-    x, y, z, w = np.moveaxis(quat_xyzw, -1, 0)
-    two_s = 2.0 / np.sum(quat_xyzw * quat_xyzw, axis=-1)
-    rows = (
-        1 - two_s * (y * y + z * z), two_s * (x * y - z * w), two_s * (x * z + y * w),
-        two_s * (x * y + z * w), 1 - two_s * (x * x + z * z), two_s * (y * z - x * w),
-        two_s * (x * z - y * w), two_s * (y * z + x * w), 1 - two_s * (x * x + y * y),
-    )
-    return np.stack(rows, axis=-1).reshape(quat_xyzw.shape[:-1] + (3, 3))
-
-
-def cam_to_world_from_world_to_cam(world_to_cam: np.ndarray) -> np.ndarray:
-    """Invert rigid world-to-camera extrinsics in closed form: ``[R|t] -> [R^T | -R^T t]``.
-
-    Args:
-        world_to_cam: (..., 3, 4) or (..., 4, 4) rigid extrinsics.
-    Returns:
-        (..., 4, 4) camera-to-world poses.
-    """
-    world_to_cam = np.asarray(world_to_cam, dtype=np.float64)
-    rotation_t = np.swapaxes(world_to_cam[..., :3, :3], -1, -2)
-    translation = world_to_cam[..., :3, 3]
-    cam_to_world = np.zeros(world_to_cam.shape[:-2] + (4, 4))
-    cam_to_world[..., :3, :3] = rotation_t
-    cam_to_world[..., :3, 3] = -np.einsum("...ij,...j->...i", rotation_t, translation)
-    cam_to_world[..., 3, 3] = 1.0
-    return cam_to_world
-
-
 def cam_to_world_from_pose_encoding(pose_encoding: np.ndarray) -> np.ndarray:
     """Camera-to-world poses from StreamVGGT's ``absT_quaR_FoV`` pose encoding.
 
     The encoding ``[t(3), quat_xyzw(4), fov_h, fov_w]`` decodes (``pose_encoding_to_extri_intri``)
     to a **world-to-camera** ``[R|t]``; it must be inverted before trajectory alignment. CUT3R's own
-    decoder (c2w, quaternion wxyz) is a different convention and must not be used here.
+    decoder (c2w, quaternion wxyz) is a different convention and must not be used here. The model's
+    quaternions are not normalised; ``geometry.quat_to_mat`` (as upstream) needs no normalisation.
 
     Args:
         pose_encoding: (..., 9) pose encodings; the field-of-view entries are ignored.
     Returns:
-        (..., 4, 4) camera-to-world poses.
+        (..., 4, 4) float64 camera-to-world poses.
     """
-    pose_encoding = np.asarray(pose_encoding, dtype=np.float64)
-    rotation = rotation_from_quaternion_xyzw(pose_encoding[..., 3:7])
-    world_to_cam = np.concatenate([rotation, pose_encoding[..., :3, None]], axis=-1)
-    return cam_to_world_from_world_to_cam(world_to_cam)
+    world_to_cam = geometry.pose_encoding_to_extrinsic(np.asarray(pose_encoding, dtype=np.float64))
+    return geometry.camera_to_world(world_to_cam)
 
 
 def umeyama_alignment(

@@ -305,17 +305,6 @@ def test_tum_layout_errors(fake_copy):
         datasets.load_tum_pose_sequence(dataset_root(root, "tum"), folder.name)
 
 
-def test_tum_trajectory_comments_and_columns(tmp_path):
-    path = tmp_path / "traj.txt"
-    path.write_text("# timestamp tx ty tz qx qy qz qw\n1.0 1 2 3 0 0 0 1\n\n2.0 1 2 3 0 0 1 0\n")
-    timestamps, cam_to_world = datasets.read_tum_trajectory(path)
-    np.testing.assert_array_equal(timestamps, [1.0, 2.0])
-    np.testing.assert_allclose(cam_to_world[1, :3, :3], np.diag([-1.0, -1.0, 1.0]), atol=1e-12)
-    path.write_text("1.0 1 2 3\n")
-    with pytest.raises(ValueError, match="8 columns"):
-        datasets.read_tum_trajectory(path)
-
-
 def test_missing_dataset_root_is_named(tmp_path):
     with pytest.raises(DatasetLayoutError, match="image_gathered"):
         datasets.list_kitti_sequences(tmp_path / "kitti")

@@ -9,10 +9,8 @@ from evict3r_jax.eval.pose_metrics import (
     align_trajectory_sim3,
     average_pose_metrics,
     cam_to_world_from_pose_encoding,
-    cam_to_world_from_world_to_cam,
     evaluate_trajectory,
     relative_pose_errors,
-    rotation_from_quaternion_xyzw,
     umeyama_alignment,
 )
 
@@ -39,28 +37,13 @@ def apply_sim3(scale, rotation, translation, poses):
     return moved
 
 
-def test_quaternion_matches_scipy_and_ignores_norm():
-    quats = Rotation.random(16, random_state=1).as_quat()  # xyzw
-    expected = Rotation.from_quat(quats).as_matrix()
-    np.testing.assert_allclose(rotation_from_quaternion_xyzw(quats), expected, atol=1e-12)
-    np.testing.assert_allclose(rotation_from_quaternion_xyzw(3.0 * quats), expected, atol=1e-12)
-
-
 def test_pose_encoding_is_world_to_camera():
     cam_to_world = random_trajectory(8, seed=2)
     world_to_cam = np.linalg.inv(cam_to_world)
-    encoding = np.concatenate(
-        [world_to_cam[:, :3, 3], Rotation.from_matrix(world_to_cam[:, :3, :3]).as_quat(), np.ones((8, 2))],
-        axis=-1,
-    )
+    # scipy's xyzw quaternions scaled by 3: the model's quaternions are not unit, and need not be.
+    quaternions = 3.0 * Rotation.from_matrix(world_to_cam[:, :3, :3]).as_quat()
+    encoding = np.concatenate([world_to_cam[:, :3, 3], quaternions, np.ones((8, 2))], axis=-1)
     np.testing.assert_allclose(cam_to_world_from_pose_encoding(encoding), cam_to_world, atol=1e-10)
-
-
-def test_closed_form_inverse():
-    cam_to_world = random_trajectory(5, seed=3)
-    world_to_cam = np.linalg.inv(cam_to_world)
-    np.testing.assert_allclose(cam_to_world_from_world_to_cam(world_to_cam[:, :3]), cam_to_world, atol=1e-10)
-    np.testing.assert_allclose(cam_to_world_from_world_to_cam(world_to_cam), cam_to_world, atol=1e-10)
 
 
 def test_umeyama_recovers_similarity_and_handles_reflection():

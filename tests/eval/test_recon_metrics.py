@@ -5,7 +5,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from evict3r_jax.eval.fake_data import camera_path, render_room
-from evict3r_jax.eval.datasets import depth_to_world_points
 from evict3r_jax.eval.recon_metrics import (
     accuracy_completion_normal_consistency,
     average_recon_metrics,
@@ -48,15 +47,10 @@ def rendered_sequence(num_frames=2, size=(518, 392), keep_every=3):
     """
     intrinsics = np.array([[400.0, 0, 259.0], [0, 400.0, 196.0], [0, 0, 1]])
     poses = camera_path(num_frames)
-    points, valid = [], []
-    for pose in poses:
-        depth, _ = render_room(pose, intrinsics, *size)
-        sparse = np.zeros_like(depth)
-        sparse[::keep_every, ::keep_every] = depth[::keep_every, ::keep_every]
-        frame_points, frame_valid = depth_to_world_points(sparse, intrinsics, pose)
-        points.append(frame_points)
-        valid.append(frame_valid)
-    return np.stack(points), np.stack(valid), poses
+    points = np.stack([render_room(pose, intrinsics, *size)[1] for pose in poses])
+    valid = np.zeros(points.shape[:3], dtype=bool)
+    valid[:, ::keep_every, ::keep_every] = True
+    return points, valid, poses
 
 
 def test_lower_median_takes_the_lower_middle():
