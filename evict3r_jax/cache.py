@@ -73,7 +73,8 @@ def init_caches(cfg: ModelConfig, image_hw: tuple[int, int], capacity: int, came
     Cc = camera_capacity_frames * cfg.camera_iterations
     D, Hc = cfg.camera_trunk_depth, cfg.camera_num_heads
     Dhc = 2 * cfg.embed_dim // Hc
-    camera = CameraCache(k=jnp.zeros((D, Hc, Cc, Dhc), dtype), v=jnp.zeros((D, Hc, Cc, Dhc), dtype),
+    # The camera head runs in float32 whatever the model dtype (upstream disables autocast for the heads).
+    camera = CameraCache(k=jnp.zeros((D, Hc, Cc, Dhc), jnp.float32), v=jnp.zeros((D, Hc, Cc, Dhc), jnp.float32),
                          valid=jnp.zeros((Cc,), bool), frame_id=jnp.full((Cc,), -1, jnp.int32),
                          iteration=jnp.full((Cc,), -1, jnp.int32))
     return kv, camera
@@ -160,3 +161,12 @@ def camera_attention_over_cache(slots: Int[Array, "iterations"], frame_index: In
         return out[None], cam
 
     return core
+
+
+def retained_token_mask(kv: KVCache, num_frames: int, tokens_per_frame: int) -> Bool[Array, "L F N"]:
+    """Which tokens of which frame each layer still holds: [layer, frame, token in frame], for pictures."""
+    L = kv.valid.shape[0]
+    flat = jnp.where(kv.valid, kv.frame_id * tokens_per_frame + kv.token_id, num_frames * tokens_per_frame)
+    mask = jnp.zeros((L, num_frames * tokens_per_frame), bool)
+    mask = jax.vmap(lambda m, i: m.at[i].set(True, mode="drop"))(mask, flat)
+    return mask.reshape(L, num_frames, tokens_per_frame)

@@ -94,10 +94,26 @@ def hard_protected(ctx: StepContext, window) -> Bool[Array, "L C"]:
     return ctx.valid & ((ctx.frame_id == 0) | recent)
 
 
-def targets_above_floor(floor: Int[Array, "L"], budget_total, weights: Float[Array, "L"]) -> Int[Array, "L"]:
-    """floor + floor((budget - sum(floor)) * w): the layers' targets never sum above the budget."""
+def targets_above_floor(floor: Int[Array, "L"], demand: Int[Array, "L"], budget_total,
+                        weights: Float[Array, "L"]) -> Int[Array, "L"]:
+    """floor + a weighted water-filling of the spare budget, capped by each layer's demand (its valid tokens).
+
+    Budget a layer cannot use flows to the others in proportion to their weights, so the targets never sum
+    above the budget, and a budget covering every token evicts nothing.
+    """
+    need = jnp.maximum(demand - floor, 0).astype(jnp.float32)
     spare = jnp.maximum(budget_total - floor.sum(), 0.0)
-    return floor + jnp.floor(spare * weights).astype(jnp.int32)
+
+    def fill(_, carry):
+        alloc, left = carry
+        open_ = alloc < need
+        w = jnp.where(open_, weights, 0.0)
+        share = jnp.where(w.sum() > 0, left * w / jnp.maximum(w.sum(), 1e-30), 0.0)
+        give = jnp.minimum(share, need - alloc)
+        return alloc + give, left - give.sum()
+
+    alloc, _ = jax.lax.fori_loop(0, floor.shape[0], fill, (jnp.zeros_like(need), spare))
+    return floor + jnp.floor(alloc + 1e-4).astype(jnp.int32)
 
 
 def exposure_update(ev: EvictionState, ctx: StepContext) -> Int[Array, "L C"]:
@@ -199,13 +215,13 @@ def _window_update(ev, stat, ctx):
 
 def _weighted_allocate(ev, stat, ctx):
     floor = hard_protected(ctx, ev.window).sum(-1).astype(jnp.int32)
-    return targets_above_floor(floor, ev.budget_total, layer_weights(stat, ctx.valid, ev.temp))
+    return targets_above_floor(floor, ctx.key_count, ev.budget_total, layer_weights(stat, ctx.valid, ev.temp))
 
 
 def _uniform_allocate(ev, stat, ctx):
     floor = hard_protected(ctx, ev.window).sum(-1).astype(jnp.int32)
     L = ctx.valid.shape[0]
-    return targets_above_floor(floor, ev.budget_total, jnp.full((L,), 1.0 / L))
+    return targets_above_floor(floor, ctx.key_count, ev.budget_total, jnp.full((L,), 1.0 / L))
 
 
 POLICIES: dict[str, Policy] = {

@@ -66,8 +66,10 @@ def stacked_blocks(n: int, dim: int, num_heads: int, mlp_ratio: float, qk_norm: 
 
 # ----------------------------------------------------------------------------------------------- forward
 def linear(p: dict, x: Float[Array, "... i"]) -> Float[Array, "... o"]:
-    y = jnp.einsum("...i,io->...o", x, p["kernel"].astype(x.dtype))
-    return y + p["bias"].astype(x.dtype)
+    """x @ kernel + bias in the kernel's dtype: bf16 kernels give bf16 matmuls (like torch autocast) while the
+    residual stream, norms and softmax stay float32."""
+    kernel = p["kernel"]
+    return jnp.einsum("...i,io->...o", x.astype(kernel.dtype), kernel) + p["bias"].astype(kernel.dtype)
 
 
 def layer_norm(p: dict | None, x: Float[Array, "... d"], eps: float) -> Float[Array, "... d"]:

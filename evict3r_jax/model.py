@@ -45,6 +45,16 @@ def abstract_params(cfg: ModelConfig) -> dict:
     return nnx.to_pure_dict(state)
 
 
+def cast_params(params: dict, dtype) -> dict:
+    """The bf16 mode: aggregator matmul kernels in ``dtype``; norms, tokens and both heads stay float32, as
+    under upstream's autocast (the heads run with autocast disabled)."""
+    def cast(path, x):
+        name = "/".join(str(getattr(k, "key", k)) for k in path)
+        return x.astype(dtype) if name.startswith("aggregator/") and name.endswith("kernel") else x
+
+    return jax.tree_util.tree_map_with_path(cast, params)
+
+
 def count_params(tree) -> int:
     return sum(int(x.size) for x in jax.tree_util.tree_leaves(tree))
 

@@ -1,0 +1,349 @@
+"""The ``evict3r-jax`` command line: argument parsing and error reporting only (the jobs live in runner.py).
+
+    evict3r-jax run INPUT --out DIR [options]       stream a folder of images, a glob or a video
+    evict3r-jax run --example --out DIR             the built-in synthetic room (README's main command)
+    evict3r-jax convert IN OUT [--preset NAME]      torch checkpoint -> orbax directory
+    evict3r-jax benchmark ...                       when evict3r_jax/benchmark.py exists (its main(argv))
+    evict3r-jax eval ...                            when evict3r_jax/eval/cli.py exists (its main(argv))
+
+Exit codes: 0 done; 2 bad input or options (the message names the file or option; the traceback only with
+``--log-level debug``); 130 interrupted (Ctrl-C); 1 anything else (an internal error, with its traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import logging
+import sys
+import traceback
+from typing import Sequence
+
+PROG = "evict3r-jax"
+EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+LOG_LEVELS = ("debug", "info", "warning", "error")
+# Sub-commands others provide: name -> (module with main(argv) -> int | None, one-line help). Each is listed
+# and forwarded to only when its module exists, and parses its own arguments.
+EXTERNAL_COMMANDS = {
+    "benchmark": ("evict3r_jax.benchmark", "latency, memory and agreement benchmarks (see its --help)"),
+    "eval": ("evict3r_jax.eval.cli", "evaluate on the paper's benchmarks (see its --help)"),
+}
+# Loggers the CLI shows (the libraries' own warnings, e.g. jax's, go through the root logger as usual).
+OWN_LOGGERS = ("evict3r_jax", "weights_convert")
+
+
+def _module_exists(name: str) -> bool:
+    try:
+        return importlib.util.find_spec(name) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+class _StderrHandler(logging.Handler):
+    """Writes to the current sys.stderr (so it follows redirection) without breaking a tqdm bar."""
+
+    def emit(self, record):
+        try:
+            message = self.format(record)
+            try:
+                from tqdm import tqdm
+
+                tqdm.write(message, file=sys.stderr)
+            except ImportError:  # pragma: no cover
+                sys.stderr.write(message + "\n")
+        except Exception:  # noqa: BLE001
+            self.handleError(record)
+
+
+class _Logging:
+    """Attach a handler to the project's loggers for the duration of one command."""
+
+    def __init__(self, level: str):
+        self.level = getattr(logging, level.upper())
+        self.handler = _StderrHandler()
+        self.handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"
+                                                    if self.level <= logging.DEBUG else "%(levelname)s: %(message)s"))
+        self.saved = []
+
+    def __enter__(self):
+        for name in OWN_LOGGERS:
+            logger = logging.getLogger(name)
+            self.saved.append((logger, logger.level, logger.propagate))
+            logger.setLevel(self.level)
+            logger.addHandler(self.handler)
+            logger.propagate = False
+        return self
+
+    def __exit__(self, *exc):
+        for logger, level, propagate in self.saved:
+            logger.removeHandler(self.handler)
+            logger.setLevel(level)
+            logger.propagate = propagate
+
+
+def _add_logging_options(parser: argparse.ArgumentParser, quiet: bool = True):
+    if quiet:
+        parser.add_argument("--quiet", "-q", action="store_true",
+                            help="no progress bar and only warnings and errors (default log level: warning)")
+    parser.add_argument("--log-level", choices=LOG_LEVELS, default=None,
+                        help="logging level (default: info, or warning with --quiet); debug also shows tracebacks")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=PROG, description="Memory-bounded streaming 3D reconstruction "
+                                     "(StreamVGGT in JAX): frames in; depth, point cloud, trajectory and a memory "
+                                     "report out.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    run = commands.add_parser("run", help="stream a folder of images, a glob or a video into an output folder",
+                              description="Stream frames through the model; every frame's results are written as "
+                              "they are produced, the point cloud, trajectory and summary at the end.")
+    run.add_argument("input", nargs="?", help="a folder of images (natural order), a glob pattern, an image or a "
+                     "video file")
+    run.add_argument("--example", action="store_true", help="write the built-in synthetic room sequence (with its "
+                     "ground truth) into OUT/input and run on it")
+    run.add_argument("--example-frames", type=_positive_int, default=16, help="frames of --example (default 16)")
+    run.add_argument("--out", "-o", required=True, help="output folder")
+    model = run.add_argument_group("model")
+    model.add_argument("--checkpoint", help="an orbax directory made by `convert`, or a torch .pth/.safetensors "
+                       "file (converted on the fly and cached); without one the model has RANDOM weights")
+    model.add_argument("--preset", help="architecture (streamvggt_1b, tiny, tiny_dino, mid; default: the "
+                       "checkpoint's; streamvggt_1b for a torch file; tiny without a checkpoint)")
+    model.add_argument("--cache-dir", default=None, help="where converted torch checkpoints and compiled XLA "
+                       "programs are cached (default ~/.cache/evict3r-jax)")
+    model.add_argument("--no-compilation-cache", action="store_true", help="do not keep compiled programs in "
+                       "CACHE_DIR/xla (the cache makes later runs start in seconds)")
+    model.add_argument("--dtype", default="float32", help="compute dtype (only float32 for now)")
+    model.add_argument("--camera-mode", default="upstream", choices=("upstream", "per_iteration"),
+                       help="camera-head cache: upstream inference() (default) or one cache per refinement "
+                       "iteration (equals the clip forward)")
+    model.add_argument("--seed", type=_positive_int, default=0, help="seed of the random weights (no checkpoint)")
+    frames = run.add_argument_group("frames")
+    frames.add_argument("--mode", default="crop", choices=("crop", "pad"), help="preprocessing as upstream "
+                        "(default crop)")
+    frames.add_argument("--size", type=_positive_int, default=518, help="model input width (crop) or side (pad), "
+                        "a multiple of 14 (default 518)")
+    frames.add_argument("--stride", type=_positive_int, default=1, help="keep every N-th frame (default 1)")
+    frames.add_argument("--max-frames", type=_positive_int, default=None, help="stop after N frames")
+    cache = run.add_argument_group("cache")
+    cache.add_argument("--capacity-frames", type=_positive_int, default=None, help="KV-cache capacity in frames "
+                       "(default: the number of frames; a video of unknown length needs this or --max-frames)")
+    cache.add_argument("--camera-capacity-frames", type=_positive_int, default=None, help="camera-head cache "
+                       "capacity in frames (default: --capacity-frames); past it the oldest frame but the first "
+                       "is dropped")
+    outputs = run.add_argument_group("outputs")
+    outputs.add_argument("--conf-percentile", type=float, default=None, help="point cloud: keep points whose "
+                         "confidence is above this percentile (default 50 unless --conf-threshold is given)")
+    outputs.add_argument("--conf-threshold", type=float, default=None, help="point cloud: keep points with "
+                         "confidence >= this (with --conf-percentile, the stricter wins)")
+    outputs.add_argument("--max-points", type=_positive_int, default=4_000_000, help="at most this many points "
+                         "in points.ply (default 4,000,000)")
+    outputs.add_argument("--glb", action="store_true", help="also write scene.glb with camera frusta (needs trimesh)")
+    _add_logging_options(run)
+
+    convert = commands.add_parser("convert", help="convert a torch checkpoint into an orbax directory",
+                                  description=CONVERT_DESCRIPTION)
+    add_convert_arguments(convert)
+
+    for name, (module, help_text) in EXTERNAL_COMMANDS.items():
+        if _module_exists(module):
+            commands.add_parser(name, help=help_text, add_help=False)
+    return parser
+
+
+CONVERT_DESCRIPTION = ("Convert a torch StreamVGGT checkpoint (.pth/.pt/.safetensors) into an orbax directory "
+                       "that `evict3r-jax run --checkpoint` loads. Refuses, listing every offender, a checkpoint "
+                       "with unmapped or missing keys or wrong shapes; reports the track-head keys it skips.")
+
+
+def add_convert_arguments(parser: argparse.ArgumentParser):
+    parser.add_argument("source", metavar="IN", help="torch checkpoint (.pth/.pt/.safetensors)")
+    parser.add_argument("destination", metavar="OUT", help="output orbax checkpoint directory")
+    parser.add_argument("--preset", default="streamvggt_1b", help="architecture of the checkpoint "
+                        "(default streamvggt_1b, the released lch01/StreamVGGT checkpoints.pth)")
+    _add_logging_options(parser, quiet=False)
+
+
+def _version() -> str:
+    from evict3r_jax import __version__
+
+    return __version__
+
+
+# ----------------------------------------------------------------------------------------------------
+# Commands
+# ----------------------------------------------------------------------------------------------------
+
+
+def enable_compilation_cache(cache_dir: str | None) -> str | None:
+    """Keep compiled XLA programs (the step, and the many small ones of random initialisation) on disk.
+
+    Only when the user has not configured JAX's cache already (JAX_COMPILATION_CACHE_DIR); it takes effect
+    only before the process's first compilation, which is the case for the command line.
+    """
+    import os
+
+    import jax
+
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR") or jax.config.jax_compilation_cache_dir:
+        return jax.config.jax_compilation_cache_dir
+    from evict3r_jax import runner
+
+    path = os.path.join(os.path.expanduser(cache_dir or str(runner.DEFAULT_CACHE_DIR)), "xla")
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as error:
+        logging.getLogger(__name__).warning("no compilation cache (%s): %s", path, error)
+        return None
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    return path
+
+
+def _cmd_run(args, parser) -> int:
+    from evict3r_jax import runner
+
+    if args.example == (args.input is not None):
+        parser.error("give INPUT or --example (one of them)")
+    if not args.no_compilation_cache:
+        enable_compilation_cache(args.cache_dir)
+    options = dict(
+        checkpoint=args.checkpoint, preset=args.preset, cache_dir=args.cache_dir, mode=args.mode, size=args.size,
+        stride=args.stride, max_frames=args.max_frames, dtype=args.dtype, camera_mode=args.camera_mode,
+        capacity_frames=args.capacity_frames, camera_capacity_frames=args.camera_capacity_frames,
+        conf_percentile=args.conf_percentile, conf_threshold=args.conf_threshold, max_points=args.max_points,
+        glb=args.glb, progress=not args.quiet and sys.stderr is not None, seed=args.seed,
+    )
+    if args.example:
+        summary = runner.run_example(args.out, n_frames=args.example_frames, **options)
+    else:
+        summary = runner.run_stream_to_dir(args.input, args.out, **options)
+    _report(summary)
+    return EXIT_OK
+
+
+def _report(summary: dict):
+    """The final short report (stdout)."""
+    out = summary.get("out_dir")
+    timing = summary.get("timing", {})
+    outputs = summary.get("outputs", {})
+    state = "done" if summary.get("completed") else f"STOPPED at frame {summary.get('stopped_at')}"
+    lines = [f"{state}: {summary.get('frames', 0)} frames of {summary['input']['image_width']}x"
+             f"{summary['input']['image_height']} -> {out}"]
+    mean = timing.get("latency_ms_mean")
+    compile_s = timing.get("compile_s")
+    lines.append("  " + ", ".join(filter(None, [
+        f"compile {compile_s:.1f} s" if compile_s is not None else None,
+        f"first step {timing['first_step_ms']:.0f} ms" if timing.get("first_step_ms") is not None else None,
+        f"then {mean:.1f} ms/frame" if mean is not None else None,
+        f"cache {summary['cache']['bytes']['total'] / 2**20:.1f} MiB",
+        f"peak RSS {summary['memory']['peak_rss_bytes'] / 2**20:.0f} MiB" if "memory" in summary else None,
+    ])))
+    files = [outputs.get(k) for k in ("frames_dir", "depth_dir", "points_ply", "trajectory_tum", "intrinsics_json",
+                                      "glb", "summary") if outputs.get(k)]
+    lines.append("  wrote " + ", ".join(f"{f}/" if f in ("frames", "depth") else f for f in files)
+                 + (f" ({outputs['points']} points)" if "points" in outputs else ""))
+    if summary.get("random_weights"):
+        lines.append("  WARNING: RANDOM WEIGHTS (no --checkpoint): these results mean nothing")
+    print("\n".join(lines), flush=True)
+
+
+def _cmd_convert(args) -> int:
+    from evict3r_jax import runner
+
+    report = runner.convert_checkpoint(args.source, args.destination, preset=args.preset)
+    print(f"converted {args.source} -> {args.destination} (preset {args.preset})\n{runner.describe_report(report)}",
+          flush=True)
+    return EXIT_OK
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from evict3r_jax.io import InputError
+
+    errors: list[type[BaseException]] = [InputError]
+    try:
+        from weights_convert import ConversionError
+
+        errors.append(ConversionError)
+    except ImportError:  # pragma: no cover
+        pass
+    return tuple(errors)
+
+
+def _fail(message: str, error: BaseException | None, debug: bool, code: int) -> int:
+    if debug and error is not None:
+        traceback.print_exception(error, file=sys.stderr)
+    sys.stderr.write(f"{PROG}: error: {message}\n")
+    sys.stderr.flush()
+    return code
+
+
+def _partial_note(error: BaseException) -> str:
+    summary = getattr(error, "summary", None)
+    if not isinstance(summary, dict):
+        return ""
+    return (f"\n  stopped at frame {summary.get('stopped_at')}; the {summary.get('frames', 0)} frames before it and "
+            f"the trajectory, point cloud and summary for them are in {summary.get('out_dir')}")
+
+
+def _dispatch(args, parser) -> int:
+    if args.command == "run":
+        return _cmd_run(args, parser)
+    if args.command == "convert":
+        return _cmd_convert(args)
+    parser.print_help(sys.stderr)
+    return EXIT_USAGE
+
+
+def run_command(args, parser) -> int:
+    """Run a parsed command with the CLI's logging and error reporting."""
+    level = args.log_level or ("warning" if getattr(args, "quiet", False) else "info")
+    debug = level == "debug"
+    with _Logging(level):
+        try:
+            return _dispatch(args, parser)
+        except KeyboardInterrupt as error:
+            return _fail("interrupted" + _partial_note(error), error, debug, EXIT_INTERRUPTED)
+        except _user_errors() as error:
+            return _fail(f"{error}{_partial_note(error)}", error, debug, EXIT_USAGE)
+        except FileNotFoundError as error:
+            return _fail(str(error), error, debug, EXIT_USAGE)
+        except Exception as error:  # noqa: BLE001 - an internal error: show everything
+            traceback.print_exception(error, file=sys.stderr)
+            return _fail(f"{type(error).__name__}: {error}{_partial_note(error)}", None, debug, EXIT_ERROR)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in EXTERNAL_COMMANDS and _module_exists(EXTERNAL_COMMANDS[argv[0]][0]):
+        module = importlib.import_module(EXTERNAL_COMMANDS[argv[0]][0])
+        code = module.main(argv[1:])
+        return EXIT_OK if code is None else int(code)
+    parser = build_parser()
+    args = parser.parse_args(argv)  # exits 2 with argparse's message on a usage error
+    if args.command is None:
+        parser.print_help(sys.stderr)
+        return EXIT_USAGE
+    return run_command(args, parser)
+
+
+def convert_main(argv: Sequence[str] | None = None, prog: str = "python -m weights_convert") -> int:
+    """``python -m weights_convert IN OUT [--preset NAME]``: the convert command on its own."""
+    parser = argparse.ArgumentParser(prog=prog, description=CONVERT_DESCRIPTION)
+    add_convert_arguments(parser)
+    args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    args.command = "convert"
+    return run_command(args, parser)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
