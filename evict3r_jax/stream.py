@@ -98,6 +98,9 @@ def apply_eviction(policy: eviction.Policy, state_kv: cache.KVCache, ev: evictio
     kept = valid.sum(-1)
     report = dict(evicted=count - kept, target=jnp.minimum(wanted, eviction.NO_LIMIT),
                   clipped=jnp.maximum(jnp.minimum(wanted, count) - limit, 0))
+    if policy.needs_stats:
+        # Evict3R's per-layer sparsity signal (what softmax(-var / temp) allocates by), for plots.
+        report["attention_weights"] = eviction.layer_weights(stats, state_kv.valid, ev.temp)
     return dataclasses.replace(state_kv, valid=valid), ev, report
 
 
