@@ -90,7 +90,7 @@ def _add_logging_options(parser: argparse.ArgumentParser, quiet: bool = True):
                         help="logging level (default: info, or warning with --quiet); debug also shows tracebacks")
 
 
-def _positive_int(text: str) -> int:
+def _integer(text: str) -> int:
     try:
         return int(text)
     except ValueError:
@@ -111,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
                      "video file")
     run.add_argument("--example", action="store_true", help="write the built-in synthetic room sequence (with its "
                      "ground truth) into OUT/input and run on it")
-    run.add_argument("--example-frames", type=_positive_int, default=16, help="frames of --example (default 16)")
+    run.add_argument("--example-frames", type=_integer, default=16, help="frames of --example (default 16)")
     run.add_argument("--out", "-o", required=True, help="output folder")
     model = run.add_argument_group("model")
     model.add_argument("--checkpoint", help="an orbax directory made by `convert`, or a torch .pth/.safetensors "
@@ -122,22 +122,32 @@ def build_parser() -> argparse.ArgumentParser:
                        "programs are cached (default ~/.cache/evict3r-jax)")
     model.add_argument("--no-compilation-cache", action="store_true", help="do not keep compiled programs in "
                        "CACHE_DIR/xla (the cache makes later runs start in seconds)")
-    model.add_argument("--dtype", default="float32", help="compute dtype (only float32 for now)")
+    model.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"), help="aggregator compute "
+                       "and KV-cache dtype (heads, norms and softmax stay float32)")
     model.add_argument("--camera-mode", default="upstream", choices=("upstream", "per_iteration"),
                        help="camera-head cache: upstream inference() (default) or one cache per refinement "
                        "iteration (equals the clip forward)")
-    model.add_argument("--seed", type=_positive_int, default=0, help="seed of the random weights (no checkpoint)")
+    model.add_argument("--seed", type=_integer, default=0, help="seed of the random weights (no checkpoint)")
     frames = run.add_argument_group("frames")
     frames.add_argument("--mode", default="crop", choices=("crop", "pad"), help="preprocessing as upstream "
                         "(default crop)")
-    frames.add_argument("--size", type=_positive_int, default=518, help="model input width (crop) or side (pad), "
+    frames.add_argument("--size", type=_integer, default=518, help="model input width (crop) or side (pad), "
                         "a multiple of 14 (default 518)")
-    frames.add_argument("--stride", type=_positive_int, default=1, help="keep every N-th frame (default 1)")
-    frames.add_argument("--max-frames", type=_positive_int, default=None, help="stop after N frames")
+    frames.add_argument("--stride", type=_integer, default=1, help="keep every N-th frame (default 1)")
+    frames.add_argument("--max-frames", type=_integer, default=None, help="stop after N frames")
     cache = run.add_argument_group("cache")
-    cache.add_argument("--capacity-frames", type=_positive_int, default=None, help="KV-cache capacity in frames "
+    cache.add_argument("--capacity-frames", type=_integer, default=None, help="KV-cache capacity in frames "
                        "(default: the number of frames; a video of unknown length needs this or --max-frames)")
-    cache.add_argument("--camera-capacity-frames", type=_positive_int, default=None, help="camera-head cache "
+    cache.add_argument("--policy", default="none", help="eviction policy: evict3r (the paper's, with fixes), "
+                       "evict3r_official (the official code exactly), uniform, h2o, random, window, or none "
+                       "(default: keep every token)")
+    cache.add_argument("--budget", default=None, help="cache budget for --policy: a fraction of the stream "
+                       "(0.3), tokens per layer (4000tok) or bytes for the whole cache (512MB, 2GiB)")
+    cache.add_argument("--temp", type=float, default=1.5, help="Evict3R allocation temperature (default 1.5)")
+    cache.add_argument("--window", type=_integer, default=0, help="recent frames never evicted (default 0)")
+    cache.add_argument("--headroom", type=float, default=1.5, help="static capacity over the average per-layer "
+                       "budget (default 1.5)")
+    cache.add_argument("--camera-capacity-frames", type=_integer, default=None, help="camera-head cache "
                        "capacity in frames (default: --capacity-frames); past it the oldest frame but the first "
                        "is dropped")
     outputs = run.add_argument_group("outputs")
@@ -145,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "confidence is above this percentile (default 50 unless --conf-threshold is given)")
     outputs.add_argument("--conf-threshold", type=float, default=None, help="point cloud: keep points with "
                          "confidence >= this (with --conf-percentile, the stricter wins)")
-    outputs.add_argument("--max-points", type=_positive_int, default=4_000_000, help="at most this many points "
+    outputs.add_argument("--max-points", type=_integer, default=4_000_000, help="at most this many points "
                          "in points.ply (default 4,000,000)")
     outputs.add_argument("--glb", action="store_true", help="also write scene.glb with camera frusta (needs trimesh)")
     _add_logging_options(run)
@@ -220,6 +230,7 @@ def _cmd_run(args, parser) -> int:
         checkpoint=args.checkpoint, preset=args.preset, cache_dir=args.cache_dir, mode=args.mode, size=args.size,
         stride=args.stride, max_frames=args.max_frames, dtype=args.dtype, camera_mode=args.camera_mode,
         capacity_frames=args.capacity_frames, camera_capacity_frames=args.camera_capacity_frames,
+        policy=args.policy, budget=args.budget, temp=args.temp, window=args.window, headroom=args.headroom,
         conf_percentile=args.conf_percentile, conf_threshold=args.conf_threshold, max_points=args.max_points,
         glb=args.glb, progress=not args.quiet and sys.stderr is not None, seed=args.seed,
     )

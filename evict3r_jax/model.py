@@ -14,6 +14,7 @@ from typing import Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 from jaxtyping import Array, Float
 
@@ -32,10 +33,43 @@ class StreamVGGT(nnx.Module):
         self.point_head = dpt.DPTHead(cfg, output_dim=4, rngs=rngs)
 
 
+STACKED_GROUPS = ("aggregator/frame_blocks/", "aggregator/global_blocks/", "aggregator/patch_embed/blocks/",
+                  "camera_head/trunk/")
+
+
 def init_params(cfg: ModelConfig, seed: int = 0) -> dict:
-    """Random-init parameters as a plain nested dict (results mean nothing without a checkpoint)."""
-    _, state = nnx.split(StreamVGGT(cfg, rngs=nnx.Rngs(seed)))
-    return nnx.to_pure_dict(state)
+    """Random-init parameters as a plain nested dict of float32 arrays (results mean nothing without a checkpoint).
+
+    The NNX modules give the tree (``abstract_params``); the values are drawn with numpy by role, which takes
+    milliseconds where per-leaf XLA initialisers take tens of seconds on a small CPU: kernels N(0, 1/fan_in),
+    biases 0, norm scales 1, LayerScale at upstream's init values, special tokens N(0, 1e-6).
+    """
+    rng = np.random.default_rng(seed)
+
+    def draw(path, leaf):
+        name = "/".join(str(getattr(k, "key", k)) for k in path)
+        shape = tuple(leaf.shape)
+        per_layer = shape[1:] if name.startswith(STACKED_GROUPS) else shape
+        role = name.rsplit("/", 1)[-1]
+        if role == "kernel":
+            fan_in = int(np.prod(per_layer[:-1]))
+            return (rng.standard_normal(shape) / np.sqrt(fan_in)).astype(np.float32)
+        if role == "scale":
+            return np.ones(shape, np.float32)
+        if role == "gamma":
+            return np.full(shape, 1.0 if "patch_embed" in name else 0.01, np.float32)
+        if role == "bias":
+            bias = np.zeros(shape, np.float32)
+            if name == "camera_head/pose_branch/fc2/bias":
+                bias[7:9] = 1.0  # a positive field of view, so random weights still give finite intrinsics
+            return bias
+        if role == "pos_embed":
+            return (0.02 * rng.standard_normal(shape)).astype(np.float32)
+        if role in ("cls_token", "mask_token", "empty_pose_tokens"):
+            return np.zeros(shape, np.float32)
+        return (1e-6 * rng.standard_normal(shape)).astype(np.float32)  # camera/register tokens
+
+    return jax.tree_util.tree_map_with_path(draw, abstract_params(cfg))
 
 
 def abstract_params(cfg: ModelConfig) -> dict:

@@ -58,7 +58,7 @@ DEFAULT_CONVERT_PRESET = "streamvggt_1b"
 DEFAULT_CONF_PERCENTILE = 50.0  # keep the more confident half of the points, as upstream's demo does
 DEFAULT_MAX_POINTS = 4_000_000
 DEFAULT_EXAMPLE_FRAMES = 16
-SUPPORTED_DTYPES = ("float32",)
+SUPPORTED_DTYPES = ("float32", "bfloat16")
 CAMERA_MODES = ("upstream", "per_iteration")
 TORCH_SUFFIXES = (".pth", ".pt", ".bin", ".safetensors")
 RANDOM_WEIGHTS_WARNING = (
@@ -329,7 +329,7 @@ def load_model(checkpoint: str | os.PathLike | None = None, preset: str | None =
 def _check_options(*, dtype, camera_mode, capacity_frames, camera_capacity_frames, conf_percentile,
                    conf_threshold, max_points, glb, stride, max_frames, mode, size):
     if dtype not in SUPPORTED_DTYPES:
-        raise RunError(f"option --dtype {dtype}: not supported yet; only {', '.join(SUPPORTED_DTYPES)}")
+        raise RunError(f"option --dtype {dtype}: choose one of {', '.join(SUPPORTED_DTYPES)}")
     if camera_mode not in CAMERA_MODES:
         raise RunError(f"option --camera-mode {camera_mode}: choose one of {', '.join(CAMERA_MODES)}")
     if mode not in eio.PREPROCESS_MODES:
@@ -491,6 +491,27 @@ def _device_memory(device) -> dict | None:
     return {key: int(stats[key]) for key in keys if key in stats}
 
 
+@dataclass
+class _StatsTotals:
+    """Running totals of the step's device stats (bounded memory however long the stream)."""
+
+    last: dict | None = None
+    overflow: np.ndarray | None = None     # [L] frames that did not fit, per layer
+    evicted: np.ndarray | None = None      # [L] tokens evicted, per layer (when the step reports evictions)
+    camera_dropped: list = field(default_factory=list)
+
+    def add(self, stats: dict):
+        self.last = stats
+        if "overflow" in stats:
+            overflow = np.asarray(stats["overflow"], np.int64)
+            self.overflow = overflow if self.overflow is None else self.overflow + overflow
+        if "evicted" in stats:
+            evicted = np.asarray(stats["evicted"], np.int64)
+            self.evicted = evicted if self.evicted is None else self.evicted + evicted
+        if int(stats.get("camera_dropped_frame", -1)) >= 0:
+            self.camera_dropped.append(int(stats["camera_dropped_frame"]))
+
+
 def _stats_to_host(stats: dict) -> dict:
     return {key: np.asarray(value) for key, value in stats.items()}
 
@@ -502,14 +523,14 @@ def _jsonable_stats(stats: dict) -> dict:
 _STEP_FUNCTIONS: dict = {}
 
 
-def jitted_step(cfg: config_lib.ModelConfig, camera_mode: str = "upstream"):
-    """``stream.make_step(cfg, camera_mode=...)``, memoised per process: a second run of the same config and
-    image size (a notebook, the tests) reuses the compiled program instead of compiling it again."""
+def jitted_step(cfg: config_lib.ModelConfig, camera_mode: str = "upstream", policy: str = "none"):
+    """``stream.make_step(cfg, policy=..., camera_mode=...)``, memoised per process: a second run of the same
+    config and image size (a notebook, the tests) reuses the compiled program instead of compiling it again."""
     from evict3r_jax import stream
 
-    key = (cfg, camera_mode, stream.make_step)  # a replaced make_step (tests) gets its own entry
+    key = (cfg, camera_mode, policy, stream.make_step)  # a replaced make_step (tests) gets its own entry
     if key not in _STEP_FUNCTIONS:
-        _STEP_FUNCTIONS[key] = stream.make_step(cfg, camera_mode=camera_mode)
+        _STEP_FUNCTIONS[key] = stream.make_step(cfg, policy=policy, camera_mode=camera_mode)
     return _STEP_FUNCTIONS[key]
 
 
@@ -537,6 +558,11 @@ def run_stream_to_dir(
     camera_mode: str = "upstream",
     capacity_frames: int | None = None,
     camera_capacity_frames: int | None = None,
+    policy: str = "none",
+    budget: str | None = None,
+    temp: float = 1.5,
+    window: int = 0,
+    headroom: float = 1.5,
     conf_percentile: float | None = None,
     conf_threshold: float | None = None,
     max_points: int | None = DEFAULT_MAX_POINTS,
@@ -549,8 +575,11 @@ def run_stream_to_dir(
 
     model: an already loaded ``LoadedModel`` (e.g. from ``load_model``); otherwise ``checkpoint``/``preset``/
         ``cache_dir`` are passed to ``load_model``.
-    capacity_frames: KV-cache capacity in frames (default: the number of frames, when it can be counted);
-        nothing is evicted, so it must hold every frame of the stream.
+    capacity_frames: KV-cache capacity in frames. With ``policy="none"`` (default: the number of frames, when it
+        can be counted) nothing is evicted, so it must hold every frame of the stream.
+    policy / budget / temp / window / headroom: eviction (``evict3r_jax.eviction``); ``budget`` as
+        ``budgets.Budget.parse`` reads it: "0.3" (a fraction of the stream's length), "4000tok" (tokens per
+        layer) or "512MB" (the whole cache). The cache is then sized by the budget, whatever the length.
     conf_percentile / conf_threshold: the merged point cloud's confidence filter (default: percentile 50).
     max_points: at most this many points in points.ply (a seeded uniform subset).
     example: for ``run_example``: what to record about the generated input.
@@ -571,33 +600,56 @@ def run_stream_to_dir(
     source = eio.list_frames(input)
     source_size = eio.check_frame_sizes(source)
     n_frames = eio.count_frames(source, stride=stride, max_frames=max_frames)
-    if capacity_frames is None:
+    from evict3r_jax.budgets import Budget
+    from evict3r_jax.eviction import POLICIES
+
+    if policy not in POLICIES:
+        raise RunError(f"option --policy {policy}: choose one of {', '.join(sorted(POLICIES))}")
+    budget_spec = None
+    if policy != "none":
+        if budget is None:
+            raise RunError(f"option --policy {policy}: needs --budget (e.g. 0.3, 4000tok or 512MB)")
+        try:
+            budget_spec = Budget.parse(str(budget), horizon_frames=n_frames)
+        except ValueError as error:
+            raise RunError(f"option --budget {budget}: {error}") from error
+    elif budget is not None:
+        raise RunError("option --budget: give an eviction --policy too (policy 'none' keeps every token)")
+    if policy == "none" and capacity_frames is None:
         if n_frames is None:
             raise RunError(f"video {source.description} does not say how many frames it has: pass --max-frames "
                            "or --capacity-frames to size the cache")
         capacity_frames = n_frames
-    elif n_frames is not None and capacity_frames < n_frames:
-        raise RunError(f"option --capacity-frames {capacity_frames}: the stream has {n_frames} frames and nothing "
-                       f"is evicted yet, so the cache must hold all of them (--capacity-frames {n_frames}, or "
-                       f"--max-frames {capacity_frames})")
+    elif policy == "none" and n_frames is not None and capacity_frames < n_frames:
+        raise RunError(f"option --capacity-frames {capacity_frames}: the stream has {n_frames} frames and policy "
+                       f"'none' evicts nothing, so the cache must hold all of them (--capacity-frames {n_frames}, "
+                       f"--max-frames {capacity_frames}, or an eviction --policy with a --budget)")
+    if policy.startswith("evict3r_official") and n_frames is None:
+        raise RunError(f"option --policy {policy}: the official procedure needs the stream's length; pass "
+                       "--max-frames")
     width, height = eio.output_size(*source_size, mode=mode, target=size)
 
     # Model and cache size, before anything is allocated.
     import jax
     import jax.numpy as jnp
 
-    from evict3r_jax import stream
-
     from evict3r_jax import model as model_lib
+    from evict3r_jax import stream
 
     cfg = model.cfg if model is not None else resolve_config(checkpoint, preset)[0]
     device = jax.devices()[0]
+    compute_dtype = jnp.bfloat16 if dtype == "bfloat16" else jnp.float32
+
+    def make_state():
+        return stream.init_state(cfg, (height, width), capacity_frames, policy=policy, budget=budget_spec,
+                                 temp=temp, window=window, headroom=headroom, horizon_frames=n_frames,
+                                 camera_capacity_frames=camera_capacity_frames, dtype=compute_dtype)
+
     try:
-        abstract_state = jax.eval_shape(
-            lambda: stream.init_state(cfg, (height, width), capacity_frames,
-                                      camera_capacity_frames=camera_capacity_frames))
+        abstract_state = jax.eval_shape(make_state)
     except ValueError as error:
-        raise RunError(f"option --capacity-frames {capacity_frames}: {error}") from error
+        culprit = f"--budget {budget}" if policy != "none" else f"--capacity-frames {capacity_frames}"
+        raise RunError(f"option {culprit}: {error}") from error
     cache_parts = cache_bytes_by_part(abstract_state)
     params_bytes = _tree_bytes(model_lib.abstract_params(cfg))
     limit, where = _memory_limit(device)
@@ -629,6 +681,7 @@ def run_stream_to_dir(
             "config_name": loaded.config_name, "checkpoint": loaded.checkpoint,
             "converted_checkpoint_dir": loaded.converted_dir, "random_weights": loaded.random_weights,
             "seed": seed if loaded.random_weights else None, "dtype": dtype, "camera_mode": camera_mode,
+            "policy": policy, "budget": budget, "temp": temp, "window": window, "headroom": headroom,
             "parameters": int(sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(loaded.params))),
             "parameter_bytes": params_bytes, "conversion": loaded.conversion,
             "config": dataclasses.asdict(cfg),
@@ -650,8 +703,8 @@ def run_stream_to_dir(
                 loaded.config_name, capacity_frames, _gib(cache_parts["total"]))
 
     writer = _Writer()
-    latencies, read_ms, stats_history = [], [], []
-    last_stats: dict | None = None
+    latencies, read_ms = [], []
+    totals = _StatsTotals()
     compile_s = None
     used_names: set[str] = set()
     error: BaseException | None = None
@@ -659,17 +712,19 @@ def run_stream_to_dir(
     capacity_tokens = summary["cache"]["capacity_tokens_per_layer"]
     try:
         params = jax.device_put(loaded.params, device)
-        state = stream.init_state(cfg, (height, width), capacity_frames, camera_capacity_frames=camera_capacity_frames)
+        if dtype == "bfloat16":
+            params = model_lib.cast_params(params, jnp.bfloat16)
+        state = make_state()
         summary["cache"]["bytes"] = cache_bytes_by_part(state)
         summary["cache"]["camera_capacity_frames"] = int(state.camera.valid.shape[-1]) // cfg.camera_iterations
-        step_fn = jitted_step(cfg, camera_mode)
+        step_fn = jitted_step(cfg, camera_mode, policy)
         frames = eio.iter_frames(source, mode=mode, target=size, stride=stride, max_frames=max_frames)
         for k in range(sys.maxsize):
             read_start = time.perf_counter()
             frame = next(frames, None)
             if frame is None:
                 break
-            if k >= capacity_frames:
+            if policy == "none" and k >= capacity_frames:
                 raise RunError(f"option --capacity-frames {capacity_frames}: frame {k} of {source.description} "
                                "does not fit the cache (nothing is evicted yet); pass --max-frames "
                                f"{capacity_frames} or a larger --capacity-frames")
@@ -685,7 +740,7 @@ def run_stream_to_dir(
             outputs = jax.device_get(outputs)
             latencies.append((time.perf_counter() - step_start) * 1e3)
             last_stats = _stats_to_host(outputs.pop("stats", {}))
-            stats_history.append(last_stats)
+            totals.add(last_stats)
             name = frame.name if frame.name not in used_names else f"{frame.name}_{frame.index:06d}"
             used_names.add(name)
             writer.submit(_write_frame, out_dir, name, frame, outputs)
@@ -716,8 +771,7 @@ def run_stream_to_dir(
         logger.error("the stream stopped at %s: %s; keeping the %d frames before it", where,
                      summary["error"], len(done))
     _write_finals(out_dir, done, summary, (width, height), conf_percentile, conf_threshold, max_points, glb)
-    _finish_summary(summary, done, latencies, read_ms, stats_history, last_stats, compile_s, device, started_at,
-                    cfg, out_dir)
+    _finish_summary(summary, done, latencies, read_ms, totals, compile_s, device, started_at, out_dir)
     eio.write_json(summary_path, summary)
     if error is not None:
         error.summary = summary
@@ -781,8 +835,7 @@ def _write_finals(out_dir: Path, done: list, summary: dict, image_size, conf_per
         summary["output_errors"] = failures
 
 
-def _finish_summary(summary, done, latencies, read_ms, stats_history, last_stats, compile_s, device, started_at,
-                    cfg, out_dir):
+def _finish_summary(summary, done, latencies, read_ms, totals, compile_s, device, started_at, out_dir):
     n = len(done)
     steady = latencies[1:n] if n > 1 else []
     summary["frame_names"] = [r.name for r in done]
@@ -800,19 +853,15 @@ def _finish_summary(summary, done, latencies, read_ms, stats_history, last_stats
                 "mean/median over frames after the first",
     }
     summary["memory"] = {"peak_rss_bytes": _peak_rss_bytes(), "device": _device_memory(device)}
-    history = stats_history[:n]
-    summary["valid_tokens_per_layer"] = (np.asarray(history[-1]["valid_tokens"]).tolist()
-                                         if history and "valid_tokens" in history[-1] else None)
-    if history and "overflow" in history[0]:
-        summary["overflow_frames_per_layer"] = np.sum([h["overflow"] for h in history], axis=0).astype(int).tolist()
-    dropped = [int(h["camera_dropped_frame"]) for h in history if "camera_dropped_frame" in h
-               and int(h["camera_dropped_frame"]) >= 0]
+    last = totals.last
+    summary["valid_tokens_per_layer"] = last["valid_tokens"].tolist() if last and "valid_tokens" in last else None
+    summary["overflow_frames_per_layer"] = totals.overflow.tolist() if totals.overflow is not None else None
+    summary["evicted_tokens_per_layer"] = totals.evicted.tolist() if totals.evicted is not None else None
     summary["camera"] = {
-        "drops": len(dropped), "dropped_frames": dropped,
-        "valid_tokens": int(history[-1]["camera_valid_tokens"]) if history and "camera_valid_tokens" in history[-1]
-        else None,
+        "drops": len(totals.camera_dropped), "dropped_frames": totals.camera_dropped,
+        "valid_tokens": int(last["camera_valid_tokens"]) if last and "camera_valid_tokens" in last else None,
     }
-    summary["stats_last_frame"] = _jsonable_stats(last_stats) if last_stats is not None and history else None
+    summary["stats_last_frame"] = _jsonable_stats(last) if last else None
     written = {f"{r.name}.npz" for r in done}
     stale = sorted(p.name for p in (out_dir / FRAMES_DIR).glob("*.npz") if p.name not in written)
     if stale:
