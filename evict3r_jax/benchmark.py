@@ -9,9 +9,10 @@ What is timed:
     throw-away state (first execution), then over the stream frame by frame, each frame until its outputs are
     ready (``block_until_ready``). The KV cache holds all frames (capacity = number of frames), so every JAX frame
     attends over the same static number of slots; upstream's cache grows by one frame per step.
-  * torch: upstream ``inference`` over all frames once untimed on the first two frames (warm-up), then timed; the
+  * torch: upstream ``inference`` once untimed on the first two frames (warm-up), then timed over all frames; the
     time of frame i is measured between the starts of consecutive aggregator calls (a forward pre-hook), the last
     frame up to the return of ``inference``, so it covers the aggregator, the camera head and both DPT heads.
+  * ``--repeats N`` times N streams per side and keeps, per frame, the minimum (robust to a busy machine).
 
 With upstream, the upstream model is built with torch's default (seeded) initialisation, from the constructor
 arguments that match our config (without the track head), and its state dict is converted with our converter,
@@ -49,6 +50,13 @@ def peak_rss_mb() -> float:
 # ------------------------------------------------------------------------------------------------------------------
 # The upstream model for one of our configs
 # ------------------------------------------------------------------------------------------------------------------
+
+def _loadavg() -> tuple[float, ...] | None:
+    try:
+        return tuple(round(x, 2) for x in os.getloadavg())
+    except (AttributeError, OSError):
+        return None
+
 
 def upstream_kwargs(cfg: ModelConfig) -> dict:
     """The upstream constructor arguments of a config: Aggregator, DinoVisionTransformer, CameraHead, DPTHead.
@@ -163,8 +171,10 @@ def random_frames(n: int, height: int, width: int, seed: int = 0) -> np.ndarray:
     return np.clip(lo[:, rows][:, :, cols] + noise, 0.0, 1.0)
 
 
-def time_jax(params: dict, cfg: ModelConfig, frames: np.ndarray, camera_mode: str = "upstream") -> dict:
-    """Compile times and per-frame latency of the streaming step; also the per-frame outputs (numpy)."""
+def time_jax(params: dict, cfg: ModelConfig, frames: np.ndarray, camera_mode: str = "upstream",
+             repeats: int = 1) -> dict:
+    """Compile times and per-frame latency of the streaming step (per frame, the minimum over ``repeats``
+    streams, each from a fresh state); also the per-frame outputs (numpy)."""
     n, h, w, _ = frames.shape
     params = jax.device_put(params)
     frames_d = [jax.device_put(f) for f in frames]
@@ -178,43 +188,54 @@ def time_jax(params: dict, cfg: ModelConfig, frames: np.ndarray, camera_mode: st
     out, _ = compiled(params, state, frames_d[0])  # first execution, on a throw-away state (it is donated)
     jax.block_until_ready(out)
     t3 = time.perf_counter()
-    state = stream.init_state(cfg, (h, w), capacity_frames=n)
-    jax.block_until_ready(state)
-    ms, outs = [], []
-    for f in frames_d:
-        s = time.perf_counter()
-        out, state = compiled(params, state, f)
-        jax.block_until_ready(out)
-        ms.append(1e3 * (time.perf_counter() - s))
-        outs.append({k: np.asarray(out[k]) for k in OUTPUTS})
-    return dict(lower_s=t1 - t0, compile_s=t2 - t1, first_exec_ms=1e3 * (t3 - t2), ms=ms, outputs=outs)
+    runs, cpu = [], []
+    for _ in range(repeats):
+        state = stream.init_state(cfg, (h, w), capacity_frames=n)
+        jax.block_until_ready(state)
+        ms, cpu_ms, outs = [], [], []
+        for f in frames_d:
+            s, c = time.perf_counter(), time.process_time()
+            out, state = compiled(params, state, f)
+            jax.block_until_ready(out)
+            ms.append(1e3 * (time.perf_counter() - s))
+            cpu_ms.append(1e3 * (time.process_time() - c))
+            outs.append({k: np.asarray(out[k]) for k in OUTPUTS})
+        runs.append(ms)
+        cpu.append(cpu_ms)
+    return dict(lower_s=t1 - t0, compile_s=t2 - t1, first_exec_ms=1e3 * (t3 - t2),
+                ms=np.min(runs, axis=0).tolist(), runs_ms=runs, cpu_ms=np.min(cpu, axis=0).tolist(), outputs=outs)
 
 
-def time_upstream(model, frames: np.ndarray, warmup_frames: int = 2) -> dict:
-    """Per-frame latency of upstream ``inference`` over the frames, and its per-frame outputs (numpy)."""
+def time_upstream(model, frames: np.ndarray, warmup_frames: int = 2, repeats: int = 1) -> dict:
+    """Per-frame latency of upstream ``inference`` over the frames (per frame, the minimum over ``repeats``
+    runs), and its per-frame outputs (numpy)."""
     import torch
 
     views = [{"img": torch.from_numpy(np.ascontiguousarray(f.transpose(2, 0, 1)))[None]} for f in frames]
     starts = []
-    hook = model.aggregator.register_forward_pre_hook(lambda mod, args: starts.append(time.perf_counter()))
+    hook = model.aggregator.register_forward_pre_hook(
+        lambda mod, args: starts.append((time.perf_counter(), time.process_time())))
     try:
         with torch.no_grad():
             t = time.perf_counter()
             model.inference(views[:warmup_frames])
             warm_s = time.perf_counter() - t
-            starts.clear()
-            res = model.inference(views)
-            end = time.perf_counter()
+            runs, cpu = [], []
+            for _ in range(repeats):
+                starts.clear()
+                res = model.inference(views)
+                bounds = starts + [(time.perf_counter(), time.process_time())]
+                runs.append([1e3 * (bounds[i + 1][0] - bounds[i][0]) for i in range(len(frames))])
+                cpu.append([1e3 * (bounds[i + 1][1] - bounds[i][1]) for i in range(len(frames))])
     finally:
         hook.remove()
-    bounds = starts + [end]
-    ms = [1e3 * (bounds[i + 1] - bounds[i]) for i in range(len(frames))]
     outs = []
     for r in res.ress:
         outs.append(dict(depth=r["depth"][0, ..., 0].numpy(), depth_conf=r["depth_conf"][0].numpy(),
                          world_points=r["pts3d_in_other_view"][0].numpy(), world_points_conf=r["conf"][0].numpy(),
                          pose_enc=r["camera_pose"][0].numpy()))
-    return dict(ms=ms, warmup_s=warm_s, outputs=outs)
+    return dict(ms=np.min(runs, axis=0).tolist(), runs_ms=runs, cpu_ms=np.min(cpu, axis=0).tolist(),
+                warmup_s=warm_s, outputs=outs)
 
 
 def rel_err(ours, theirs) -> float:
@@ -229,7 +250,8 @@ def thread_settings(threads: int) -> dict:
     except AttributeError:  # not Linux
         cpus = list(range(os.cpu_count() or 1))
     info = dict(cpus=cpus, xla_flags=os.environ.get("XLA_FLAGS", ""), jax_backend=jax.default_backend(),
-                jax_device=str(jax.devices()[0]), matmul_precision=str(jax.config.jax_default_matmul_precision))
+                jax_device=str(jax.devices()[0]),
+                matmul_precision=str(jax.config.jax_default_matmul_precision or "default"))
     if "torch" in sys.modules:
         import torch
 
@@ -239,14 +261,15 @@ def thread_settings(threads: int) -> dict:
 
 def run_benchmark(cfg: ModelConfig | None = None, *, height: int = 392, width: int = 518, frames: int = 8,
                   seed: int = 0, upstream_src: str | None = None, threads: int = 2, camera_mode: str = "upstream",
-                  print_fn=print) -> dict:
+                  repeats: int = 1, print_fn=print) -> dict:
     """Time the JAX step (and upstream inference when ``upstream_src`` is given) and print the table."""
     from evict3r_jax import model as model_lib
 
     cfg = config_lib.mid() if cfg is None else cfg
     config_lib.check_image_size(cfg, height, width)
     imgs = random_frames(frames, height, width, seed + 1)
-    result: dict = dict(height=height, width=width, frames=frames, camera_mode=camera_mode)
+    result: dict = dict(height=height, width=width, frames=frames, camera_mode=camera_mode, repeats=repeats,
+                        loadavg_start=_loadavg())
     torch_model = None
     if upstream_src:
         import torch
@@ -265,17 +288,18 @@ def run_benchmark(cfg: ModelConfig | None = None, *, height: int = 392, width: i
     result["num_params"] = model_lib.count_params(params)
     result["threads"] = thread_settings(threads)
 
-    jx = time_jax(params, cfg, imgs, camera_mode)
+    jx = time_jax(params, cfg, imgs, camera_mode, repeats)
     result["jax"] = {k: v for k, v in jx.items() if k != "outputs"}
     result["peak_rss_mb_after_jax"] = peak_rss_mb()
     if torch_model is not None:
-        th = time_upstream(torch_model, imgs)
+        th = time_upstream(torch_model, imgs, repeats=repeats)
         result["torch"] = {k: v for k, v in th.items() if k != "outputs"}
         result["parity"] = {k: rel_err(np.stack([o[k] for o in jx["outputs"]]),
                                        np.stack([o[k] for o in th["outputs"]])) for k in OUTPUTS}
         result["ratio"] = [t / j for t, j in zip(th["ms"], jx["ms"])]
         result["mean_ratio_excl_frame0"] = float(np.mean(result["ratio"][1:])) if frames > 1 else None
     result["peak_rss_mb"] = peak_rss_mb()
+    result["loadavg_end"] = _loadavg()
     print_fn(format_report(result))
     return result
 
@@ -291,6 +315,8 @@ def format_report(r: dict) -> str:
              f"JAX compile: lower {r['jax']['lower_s']:.2f} s + compile {r['jax']['compile_s']:.2f} s; "
              f"first execution {r['jax']['first_exec_ms']:.0f} ms (untimed warm-up, not in the table)"]
     has_torch = "torch" in r
+    if r["repeats"] > 1:
+        lines.append(f"per frame: the minimum over {r['repeats']} timed streams on each side")
     lines.append("| frame | jax ms | torch ms | ratio torch/jax |" if has_torch else "| frame | jax ms |")
     lines.append("|---|---|---|---|" if has_torch else "|---|---|")
     for i, j in enumerate(r["jax"]["ms"]):
@@ -298,11 +324,14 @@ def format_report(r: dict) -> str:
             lines.append(f"| {i} | {j:.1f} | {r['torch']['ms'][i]:.1f} | {r['ratio'][i]:.2f} |")
         else:
             lines.append(f"| {i} | {j:.1f} |")
-    js = r["jax"]["ms"][1:] or r["jax"]["ms"]
-    lines.append(f"JAX mean per frame excluding frame 0: {np.mean(js):.1f} ms")
+    def mean1(x):
+        return float(np.mean(x[1:] if len(x) > 1 else x))
+
+    lines.append(f"JAX mean per frame excluding frame 0: {mean1(r['jax']['ms']):.1f} ms wall, "
+                 f"{mean1(r['jax']['cpu_ms']):.1f} ms process CPU time")
     if has_torch:
-        ts = r["torch"]["ms"][1:] or r["torch"]["ms"]
-        lines.append(f"torch mean per frame excluding frame 0: {np.mean(ts):.1f} ms "
+        lines.append(f"torch mean per frame excluding frame 0: {mean1(r['torch']['ms']):.1f} ms wall, "
+                     f"{mean1(r['torch']['cpu_ms']):.1f} ms process CPU time "
                      f"(warm-up inference on 2 frames: {r['torch']['warmup_s']:.2f} s, not in the table)")
         if r["mean_ratio_excl_frame0"] is not None:
             lines.append(f"mean ratio torch/jax excluding frame 0: {r['mean_ratio_excl_frame0']:.2f}")
@@ -310,6 +339,8 @@ def format_report(r: dict) -> str:
                      + ", ".join(f"{k} {v:.1e}" for k, v in r["parity"].items()))
     lines.append(f"peak RSS: {r['peak_rss_mb_after_jax']:.0f} MiB after the JAX run, {r['peak_rss_mb']:.0f} MiB "
                  "at the end (process maximum)")
+    lines.append(f"load average (1, 5, 15 min) at the start: {r['loadavg_start']}, at the end: {r['loadavg_end']} "
+                 "(wall times on a busy machine are inflated; CPU times much less so)")
     return "\n".join(lines)
 
 
@@ -334,6 +365,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2, help="torch intra-op threads and CPUs to pin to (2)")
     ap.add_argument("--no-pin", action="store_true", help="do not restrict the process to --threads CPUs")
     ap.add_argument("--camera-mode", default="upstream", choices=["upstream", "per_iteration"])
+    ap.add_argument("--repeats", type=int, default=1, help="timed streams per side; per frame the minimum (1)")
     ap.add_argument("--json", help="also write the results to this JSON file")
     args = ap.parse_args(argv)
     if not args.no_pin and hasattr(os, "sched_setaffinity"):
@@ -341,7 +373,7 @@ def main(argv: list[str] | None = None) -> int:
     result = run_benchmark(config_lib.preset(args.preset), height=args.height, width=args.width,
                            frames=args.frames, seed=args.seed,
                            upstream_src=None if args.no_upstream else args.upstream_src, threads=args.threads,
-                           camera_mode=args.camera_mode)
+                           camera_mode=args.camera_mode, repeats=args.repeats)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=1)

@@ -189,16 +189,21 @@ def blocked_attention(q: Float[Array, "h m d"], k: Float[Array, "h c d"], v: Flo
         s = jnp.einsum("hmd,hcd->hmc", q, kblk).astype(jnp.float32) * scale
         return jnp.where(ablk[None, None, :], s, MASK_VALUE)
 
-    def online(carry, xs):
+    def online_update(carry, kblk, vblk, ablk):
         mx, denom, acc = carry
-        kblk, vblk, ablk = xs
         s = logits(kblk, ablk)
         mx_new = jnp.maximum(mx, s.max(-1))
         p = jnp.where(ablk[None, None, :], jnp.exp(s - mx_new[..., None]), 0.0)
         corr = jnp.exp(mx - mx_new)
         denom = denom * corr + p.sum(-1)
         acc = acc * corr[..., None] + jnp.einsum("hmc,hcd->hmd", p.astype(vblk.dtype), vblk).astype(jnp.float32)
-        return (mx_new, denom, acc), None
+        return mx_new, denom, acc
+
+    def online(carry, xs):
+        kblk, vblk, ablk = xs
+        # Blocks with no valid key are skipped, so a step costs what the cache holds, not its capacity.
+        carry = jax.lax.cond(ablk.any(), lambda c: online_update(c, kblk, vblk, ablk), lambda c: c, carry)
+        return carry, None
 
     init = (jnp.full((h, m), MASK_VALUE, jnp.float32), jnp.zeros((h, m), jnp.float32),
             jnp.zeros((h, m, d), jnp.float32))
@@ -209,10 +214,14 @@ def blocked_attention(q: Float[Array, "h m d"], k: Float[Array, "h c d"], v: Flo
         return out, None
     lse = mx + jnp.log(denom)
 
+    def block_totals(kblk, ablk):
+        p = jnp.where(ablk[None, None, :], jnp.exp(logits(kblk, ablk) - lse[..., None]), 0.0)
+        return p.mean(0).sum(0)
+
     def totals(_, xs):
         kblk, ablk = xs
-        p = jnp.where(ablk[None, None, :], jnp.exp(logits(kblk, ablk) - lse[..., None]), 0.0)
-        return None, p.mean(0).sum(0)
+        return None, jax.lax.cond(ablk.any(), block_totals, lambda k, a: jnp.zeros((block,), jnp.float32),
+                                  kblk, ablk)
 
     _, tot = jax.lax.scan(totals, None, (kb, ab))
     return out, tot.reshape(c)

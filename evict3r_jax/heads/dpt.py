@@ -92,25 +92,39 @@ def resize_bilinear_align_corners(x: Float[Array, "n h w c"], size: tuple[int, i
     return jnp.einsum("Hh,nhwc,Ww->nHWc", mh, x, mw)
 
 
-def uv_pos_embed(h: int, w: int, channels: int, aspect: float) -> np.ndarray:
-    """Upstream ``create_uv_grid`` + ``position_grid_to_embed`` (omega 100): [h, w, channels], float32."""
+def uv_pos_embed_tables(h: int, w: int, channels: int, aspect: float) -> tuple[np.ndarray, np.ndarray]:
+    """Upstream ``create_uv_grid`` + ``position_grid_to_embed`` (omega 100), factored: the first half of the
+    channels depends only on the column (u), the second only on the row (v). Returns ([w, C/2], [h, C/2])."""
     diag = (aspect ** 2 + 1.0) ** 0.5
     span_x, span_y = aspect / diag, 1.0 / diag
     u = np.linspace(-span_x * (w - 1) / w, span_x * (w - 1) / w, w, dtype=np.float32)
     v = np.linspace(-span_y * (h - 1) / h, span_y * (h - 1) / h, h, dtype=np.float32)
-    uu, vv = np.meshgrid(u, v, indexing="xy")
     quarter = channels // 4
     omega = 1.0 / 100.0 ** (np.arange(quarter, dtype=np.float64) / quarter)
 
     def sincos(coord):
-        ang = coord.reshape(-1).astype(np.float64)[:, None] * omega[None]
+        ang = coord.astype(np.float64)[:, None] * omega[None]
         return np.concatenate([np.sin(ang), np.cos(ang)], -1).astype(np.float32)
 
-    return np.concatenate([sincos(uu), sincos(vv)], -1).reshape(h, w, channels)
+    return sincos(u), sincos(v)
+
+
+def uv_pos_embed(h: int, w: int, channels: int, aspect: float) -> np.ndarray:
+    """The full [h, w, channels] embedding (for tests; the head broadcasts the two tables instead)."""
+    u_table, v_table = uv_pos_embed_tables(h, w, channels, aspect)
+    half = channels // 2
+    return np.concatenate([np.broadcast_to(u_table[None], (h, w, half)),
+                           np.broadcast_to(v_table[:, None], (h, w, half))], -1)
 
 
 def add_pos_embed(x: Float[Array, "n h w c"], aspect: float, ratio: float = 0.1) -> Float[Array, "n h w c"]:
-    return x + ratio * jnp.asarray(uv_pos_embed(x.shape[1], x.shape[2], x.shape[3], aspect), x.dtype)
+    # Broadcast in the graph from [w, C/2] and [h, C/2] tables: a full-resolution constant would be ~100 MB
+    # per head at 518x392 and slow XLA's constant folding.
+    _, h, w, c = x.shape
+    u_table, v_table = (jnp.asarray(t, x.dtype) for t in uv_pos_embed_tables(h, w, c, aspect))
+    emb = jnp.concatenate([jnp.broadcast_to(u_table[None], (h, w, c // 2)),
+                           jnp.broadcast_to(v_table[:, None], (h, w, c // 2))], -1)
+    return x + ratio * emb
 
 
 def residual_conv_unit(p: dict, x: Array) -> Array:
