@@ -26,8 +26,10 @@ LOG_LEVELS = ("debug", "info", "warning", "error")
 # Sub-commands others provide: name -> (module with main(argv) -> int | None, one-line help). Each is listed
 # and forwarded to only when its module exists, and parses its own arguments.
 EXTERNAL_COMMANDS = {
-    "benchmark": ("evict3r_jax.benchmark", "latency, memory and agreement benchmarks (see its --help)"),
-    "eval": ("evict3r_jax.eval.cli", "evaluate on the paper's benchmarks (see its --help)"),
+    "benchmark": ("evict3r_jax.benchmark", "streaming-step latency against upstream (see its --help)"),
+    "benchmark-cache": ("evict3r_jax.benchmark_eviction", "cache memory and latency against frames, per policy "
+                        "and budget, and against the official Evict3R code (see its --help)"),
+    "eval": ("evict3r_jax.eval.runner", "evaluate on the paper's benchmarks (see its --help)"),
 }
 # Loggers the CLI shows (the libraries' own warnings, e.g. jax's, go through the root logger as usual).
 OWN_LOGGERS = ("evict3r_jax", "weights_convert")
