@@ -113,7 +113,8 @@ def targets_above_floor(floor: Int[Array, "L"], demand: Int[Array, "L"], budget_
         return alloc + give, left - give.sum()
 
     alloc, _ = jax.lax.fori_loop(0, floor.shape[0], fill, (jnp.zeros_like(need), spare))
-    return floor + jnp.floor(alloc + 1e-4).astype(jnp.int32)
+    covered = spare >= need.sum()  # a budget covering every token evicts nothing, float32 round-off or not
+    return floor + jnp.where(covered, need, jnp.floor(alloc + 1e-4)).astype(jnp.int32)
 
 
 def exposure_update(ev: EvictionState, ctx: StepContext) -> Int[Array, "L C"]:

@@ -33,10 +33,11 @@ DEFAULT_KEY_BLOCK = 1024
 def init_state(cfg: ModelConfig, image_hw: tuple[int, int], capacity_frames: int | None = None, *,
                policy: str = "none", budget: Budget | None = None, headroom: float = 1.5, temp: float = 1.5,
                window: int = 0, horizon_frames: int | None = None, camera_capacity_frames: int | None = None,
-               seed: int = 0, dtype=jnp.float32, key_block: int = DEFAULT_KEY_BLOCK) -> cache.StreamState:
+               seed: int = 0, dtype=jnp.float32, key_block: int = DEFAULT_KEY_BLOCK,
+               capacity_tokens: int | None = None) -> cache.StreamState:
     """An empty stream state for ``policy``.
 
-    Capacity: ``capacity_frames`` frames of tokens per layer, or, with a ``budget``, the planned capacity
+    Capacity: ``capacity_frames`` frames of tokens per layer (or ``capacity_tokens``), or, with a ``budget``, the planned capacity
     (``budgets.plan_cache``: headroom over the average per-layer budget plus one frame). ``policy="none"``
     never evicts: the capacity bounds the stream (the step reports ``overflow``).
     ``evict3r_official`` needs the declared length T (``horizon_frames`` or a fractional budget's).
@@ -56,6 +57,8 @@ def init_state(cfg: ModelConfig, image_hw: tuple[int, int], capacity_frames: int
         capacity, per_layer = capacity_frames * n, float(capacity_frames * n)
     if capacity_frames is not None:
         capacity = capacity_frames * n
+    if capacity_tokens is not None:  # an explicit capacity (a sweep's shared one)
+        capacity = capacity_tokens
     if capacity > key_block and capacity % key_block:
         capacity = -(-capacity // key_block) * key_block  # blocked attention needs whole key blocks
     if budget is not None and budget.kind == "fraction":
@@ -72,7 +75,8 @@ def init_state(cfg: ModelConfig, image_hw: tuple[int, int], capacity_frames: int
                          f"(frame 0 and {window} recent frames of {n} tokens); raise the budget or lower window")
     if policy != "none" and capacity < per_layer + n:
         raise ValueError(f"capacity {capacity} tokens per layer cannot hold the budget {per_layer:.0f} plus a frame")
-    cam_frames = camera_capacity_frames or max(capacity // n, 2)
+    # The camera cache defaults to the declared length when there is one (upstream never prunes it).
+    cam_frames = camera_capacity_frames or max(horizon_frames or capacity // n, 2)
     kv, cam = cache.init_caches(cfg, image_hw, capacity, cam_frames, dtype)
     ev = eviction.EvictionState(
         cum=jnp.zeros(kv.valid.shape, pol.cum_dtype), exposure=jnp.zeros(kv.valid.shape, jnp.int32),

@@ -38,12 +38,12 @@ def init_sweep(cfg: ModelConfig, image_hw: tuple[int, int], policy: str, budgets
     temps = list(temps) if temps is not None else [options.pop("temp", 1.5)] * len(budgets)
     if len(temps) != len(budgets):
         raise ValueError("give one temperature per budget")
-    n = cfg.tokens_per_frame(*image_hw)
     cum_dtype = get_policy(policy).cum_dtype
-    capacity = max(plan_cache(cfg, image_hw, b, headroom=headroom, cum_dtype=cum_dtype).capacity for b in budgets)
-    frames = -(-capacity // n)
-    return stack([stream.init_state(cfg, image_hw, frames, policy=policy, budget=b, temp=t, headroom=headroom,
-                                    **options) for b, t in zip(budgets, temps)])
+    dtype = options.get("dtype", jax.numpy.float32)
+    capacity = max(plan_cache(cfg, image_hw, b, headroom=headroom, dtype=dtype, cum_dtype=cum_dtype).capacity
+                   for b in budgets)
+    return stack([stream.init_state(cfg, image_hw, policy=policy, budget=b, temp=t, headroom=headroom,
+                                    capacity_tokens=capacity, **options) for b, t in zip(budgets, temps)])
 
 
 def make_sweep_step(cfg: ModelConfig, policy: str, *, camera_mode: str = "upstream", independent_frames=False):
