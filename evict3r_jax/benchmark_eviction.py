@@ -81,6 +81,30 @@ def make_frame(i: int, height: int, width: int, seed: int) -> np.ndarray:
     return np.clip(lo[rows][:, cols] + noise, 0.0, 1.0)
 
 
+def code_version() -> dict:
+    """The commit of the checkout, the package files changed from it, and a hash of the package's sources (to tell
+    whether the code changed while the benchmark ran: every configuration imports it afresh)."""
+    import hashlib
+
+    pkg = os.path.dirname(os.path.abspath(__file__))
+    digest = hashlib.sha256()
+    for dirpath, dirnames, filenames in sorted(os.walk(pkg)):
+        dirnames.sort()
+        for name in sorted(filenames):
+            if name.endswith(".py"):
+                with open(os.path.join(dirpath, name), "rb") as f:
+                    digest.update(name.encode() + f.read())
+    info = dict(sources_sha256=digest.hexdigest()[:16], commit=None, changed=[])
+    try:
+        git = lambda *a: subprocess.run(["git", "-C", pkg, *a], capture_output=True, text=True, timeout=20).stdout
+        info["commit"] = git("rev-parse", "--short", "HEAD").strip() or None
+        info["changed"] = [line[3:] for line in git("status", "--porcelain", "--untracked-files=no", "--", pkg)
+                           .splitlines()]
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return info
+
+
 def _int_list(text: str) -> list[int]:
     return [int(x) for x in text.replace(" ", "").split(",") if x]
 
@@ -327,6 +351,7 @@ def run_all(args, log=print) -> dict:
     os.makedirs(workdir, exist_ok=True)
     t_all = time.perf_counter()
     load_start = os.getloadavg() if hasattr(os, "getloadavg") else None
+    version_start = code_version()
     result = dict(preset=args.preset, height=h, width=w, tokens_per_frame=n, frames=frames, horizon=horizon,
                   p=args.p, temp=args.temp, headroom=args.headroom, threads=args.threads, seed=args.seed,
                   cpus=sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None)
@@ -372,6 +397,7 @@ def run_all(args, log=print) -> dict:
         result["runs"] = runs
         result["total_s"] = time.perf_counter() - t_all
         result["loadavg"] = dict(start=load_start, end=os.getloadavg() if load_start else None)
+        result["code"] = dict(start=version_start, end=code_version())
     finally:
         if not args.keep and not args.workdir:
             shutil.rmtree(workdir, ignore_errors=True)
@@ -422,6 +448,15 @@ def format_report(r: dict) -> str:
         lines.append(f"threads: every configuration in its own process, one at a time, pinned to CPUs {r['cpus']}: "
                      f"XLA's CPU pool ({any_run['jax_device']}) and, for the official code, torch with "
                      f"{r['threads']} intra-op / 1 inter-op threads, on the same {len(r['cpus'] or [])} cores")
+    code = r.get("code")
+    if code:
+        v0, v1 = code["start"], code["end"]
+        lines.append(f"code: commit {v0['commit'] or '?'}" + (f" with changes in {', '.join(v0['changed'])}"
+                                                              if v0["changed"] else "")
+                     + f"; package sources sha256 {v0['sources_sha256']}")
+        if v1["sources_sha256"] != v0["sources_sha256"]:
+            lines.append(f"WARNING: the package sources changed during the run ({v0['sources_sha256']} -> "
+                         f"{v1['sources_sha256']}): configurations run later imported other code; rerun to compare")
     la = r.get("loadavg") or {}
     if la.get("start"):
         ncpu = len(r["cpus"] or []) or os.cpu_count()
@@ -491,8 +526,7 @@ def format_report(r: dict) -> str:
                      for f in frames]
             lines.append("none, mean ms (CPU ms) per frame (1..) by stream length: " + ", ".join(
                 f"{f} frames {m:.0f} ({c:.0f})" for f, m, c in means) + f" (x{means[-1][1] / means[0][1]:.2f} "
-                f"(x{means[-1][2] / means[0][2]:.2f}) from {means[0][0]} to {means[-1][0]}): the static cache attends over every slot of its capacity, so without a "
-                "budget the cost per frame is flat in the frame index and grows with the capacity (the length).")
+                f"(x{means[-1][2] / means[0][2]:.2f}) from {means[0][0]} to {means[-1][0]})")
 
     if runs["window"]:
         lines += ["", "4. Cost of the exact statistic (second, log-sum-exp pass of layers.blocked_attention): evict3r "
