@@ -1,7 +1,7 @@
 """Eviction benchmark: KV-cache memory and per-frame latency against frames, with and without a budget.
 
     python -m evict3r_jax.benchmark_eviction                      # config.mid() at 518 wide x 392 high, 4 and 8 frames
-    python -m evict3r_jax.benchmark_eviction --full               # frames 8,16,32,64 and P 0.5,0.3,0.1 (hours on 2 CPUs)
+    python -m evict3r_jax.benchmark_eviction --full               # frames 8,16,32,64, P 0.5,0.3,0.1 (an hour or more)
     python -m evict3r_jax.benchmark_eviction --exact-scores off   # ... and the cost of the statistic (policy window)
     python -m evict3r_jax.benchmark_eviction --ev-src SCRATCH/src --ev-frames 8,16   # ... and the official Evict3R code
 
@@ -48,9 +48,6 @@ import tempfile
 import time
 
 import numpy as np
-
-OFFICIAL_OUTPUT_KEYS = ("pose_enc",)
-
 
 # ------------------------------------------------------------------------------------------------------------------
 # Small helpers (no JAX import: the torch child uses them too)
@@ -468,10 +465,10 @@ def format_report(r: dict) -> str:
     if runs["none"]:
         lines += ["", f"1. Memory against frames (policy none: capacity = the stream length; evict3r: "
                       f"Budget.fraction(P, {r['horizon']}), capacity ceil(headroom*B)+N, above 1024 rounded up to "
-                      "whole 1024-slot key blocks). alloc = cache.cache_bytes (KV + metadata + scores + camera cache); used = peak valid "
-                      "tokens over the stream (before eviction, incoming frame included) x bytes per slot; peak RSS "
-                      "= ru_maxrss of the configuration's process (XLA compilation included). Ratios: to none at the "
-                      "same frame count."]
+                      "whole 1024-slot key blocks). alloc = cache.cache_bytes (KV + metadata + scores + camera "
+                      "cache); used = peak valid tokens over the stream (before eviction, incoming frame included) "
+                      "x bytes per slot; peak RSS = ru_maxrss of the configuration's process (XLA compilation "
+                      "included). Ratios: to none at the same frame count."]
         rows = []
         for f in frames:
             none = _at(runs["none"][f], f)
@@ -612,7 +609,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--width", type=int, default=518)
     ap.add_argument("--height", type=int, default=392)
     ap.add_argument("--frames", type=_int_list, default=[4, 8],
-                    help="frame counts for tables 1-2 (4,8: about 9 min on 2 CPUs; --full for 8,16,32,64)")
+                    help="frame counts for tables 1-2 (4,8: about 4 min on 2 idle CPUs; --full for 8,16,32,64)")
     ap.add_argument("--p", type=_float_list, default=[0.5, 0.3, 0.2],
                     help="budget fractions P of Budget.fraction(P, horizon) (0.5,0.3,0.2)")
     ap.add_argument("--horizon", type=int, default=None, help="T of the budgets in tables 1, 2, 4 (max of --frames)")

@@ -40,7 +40,8 @@ def test_eviction_benchmark_prints_tables_with_sane_numbers(capsys, tmp_path):
         assert all(a <= b for a, b in zip(r["peak_rss"], r["peak_rss"][1:]))  # a high-water mark
         assert not any(r["overflow"]) and sum(r["clipped"]) == 0
         # allocated bytes are exactly the slots: depth x capacity x bytes per slot (+ the camera cache)
-        slots = r["alloc_bytes"]["kv_keys_values"] + r["alloc_bytes"]["kv_metadata"] + r["alloc_bytes"]["eviction_scores"]
+        alloc = r["alloc_bytes"]
+        slots = alloc["kv_keys_values"] + alloc["kv_metadata"] + alloc["eviction_scores"]
         assert slots == cfg.depth * r["capacity"] * r["bytes_per_slot"]
         # in use never exceeds what is allocated
         assert max(sum(v) for v in r["valid_before"]) <= cfg.depth * r["capacity"]
