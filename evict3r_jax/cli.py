@@ -99,6 +99,14 @@ def _integer(text: str) -> int:
         raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
 
 
+# Shown by `run --help`; tests/test_documented_commands.py runs every line at tiny size.
+RUN_EXAMPLES = """examples:
+  evict3r-jax run --example --out out/example                     # built-in synthetic room, random weights
+  evict3r-jax run frames/ --out out/scene --budget 0.3            # a budget alone evicts with evict3r
+  evict3r-jax run video.mp4 --out out/video --max-frames 300 --capacity-frames 300
+"""
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=PROG, description="Memory-bounded streaming 3D reconstruction "
                                      "(StreamVGGT in JAX): frames in; depth, point cloud, trajectory and a memory "
@@ -108,7 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = commands.add_parser("run", help="stream a folder of images, a glob or a video into an output folder",
                               description="Stream frames through the model; every frame's results are written as "
-                              "they are produced, the point cloud, trajectory and summary at the end.")
+                              "they are produced, the point cloud, trajectory and summary at the end.",
+                              epilog=RUN_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     run.add_argument("input", nargs="?", help="a folder of images (natural order), a glob pattern, an image or a "
                      "video file")
     run.add_argument("--example", action="store_true", help="write the built-in synthetic room sequence (with its "
@@ -140,9 +149,9 @@ def build_parser() -> argparse.ArgumentParser:
     cache = run.add_argument_group("cache")
     cache.add_argument("--capacity-frames", type=_integer, default=None, help="KV-cache capacity in frames "
                        "(default: the number of frames; a video of unknown length needs this or --max-frames)")
-    cache.add_argument("--policy", default="none", help="eviction policy: evict3r (the paper's, with fixes), "
+    cache.add_argument("--policy", default=None, help="eviction policy: evict3r (the paper's, with fixes), "
                        "evict3r_official (the official code exactly), uniform, h2o, random, window, or none "
-                       "(default: keep every token)")
+                       "(default: evict3r with a --budget, none without: keep every token)")
     cache.add_argument("--budget", default=None, help="cache budget for --policy: a fraction of the stream "
                        "(0.3), tokens per layer (4000tok) or bytes for the whole cache (512MB, 2GiB)")
     cache.add_argument("--temp", type=float, default=1.5, help="Evict3R allocation temperature (default 1.5)")
@@ -258,7 +267,7 @@ def _report(summary: dict):
         f"compile {compile_s:.1f} s" if compile_s is not None else None,
         f"first step {timing['first_step_ms']:.0f} ms" if timing.get("first_step_ms") is not None else None,
         f"then {mean:.1f} ms/frame" if mean is not None else None,
-        f"cache {summary['cache']['bytes']['total'] / 2**20:.1f} MiB",
+        f"cache {summary['cache']['bytes']['total'] / 2**20:.1f} MiB ({_describe_policy(summary['model'])})",
         f"peak RSS {summary['memory']['peak_rss_bytes'] / 2**20:.0f} MiB" if "memory" in summary else None,
     ])))
     files = [outputs.get(k) for k in ("frames_dir", "depth_dir", "points_ply", "trajectory_tum", "intrinsics_json",
@@ -268,6 +277,12 @@ def _report(summary: dict):
     if summary.get("random_weights"):
         lines.append("  WARNING: RANDOM WEIGHTS (no --checkpoint): these results mean nothing")
     print("\n".join(lines), flush=True)
+
+
+def _describe_policy(model: dict) -> str:
+    if model.get("policy", "none") == "none":
+        return "no eviction"
+    return f"policy {model['policy']}, budget {model.get('budget')}"
 
 
 def _cmd_convert(args) -> int:

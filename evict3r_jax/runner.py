@@ -58,6 +58,7 @@ DEFAULT_CONVERT_PRESET = "streamvggt_1b"
 DEFAULT_CONF_PERCENTILE = 50.0  # keep the more confident half of the points, as upstream's demo does
 DEFAULT_MAX_POINTS = 4_000_000
 DEFAULT_EXAMPLE_FRAMES = 16
+DEFAULT_POLICY = "evict3r"  # what a --budget without a --policy runs
 SUPPORTED_DTYPES = ("float32", "bfloat16")
 CAMERA_MODES = ("upstream", "per_iteration")
 TORCH_SUFFIXES = (".pth", ".pt", ".bin", ".safetensors")
@@ -409,6 +410,20 @@ def _gib(n: int) -> str:
     return f"{n / 2**30:.2f} GiB"
 
 
+def policy_for(policy: str | None, budget) -> str:
+    """The policy a run uses: a budget alone means the default eviction policy; nothing at all keeps every token."""
+    if policy is not None:
+        return policy
+    return DEFAULT_POLICY if budget is not None else "none"
+
+
+def describe_cache(policy: str, budget, capacity_frames: int | None, capacity_tokens: int, total_bytes: int) -> str:
+    """One phrase for the log: what bounds the cache (a budget under a policy, or a capacity in frames)."""
+    if policy == "none":
+        return f"full cache of {capacity_frames} frames, {_gib(total_bytes)}"
+    return f"policy {policy}, budget {budget}, {capacity_tokens} tokens per layer, {_gib(total_bytes)}"
+
+
 # ----------------------------------------------------------------------------------------------------
 # The run
 # ----------------------------------------------------------------------------------------------------
@@ -558,7 +573,7 @@ def run_stream_to_dir(
     camera_mode: str = "upstream",
     capacity_frames: int | None = None,
     camera_capacity_frames: int | None = None,
-    policy: str = "none",
+    policy: str | None = None,
     budget: str | None = None,
     temp: float = 1.5,
     window: int = 0,
@@ -577,7 +592,8 @@ def run_stream_to_dir(
         ``cache_dir`` are passed to ``load_model``.
     capacity_frames: KV-cache capacity in frames. With ``policy="none"`` (default: the number of frames, when it
         can be counted) nothing is evicted, so it must hold every frame of the stream.
-    policy / budget / temp / window / headroom: eviction (``evict3r_jax.eviction``); ``budget`` as
+    policy / budget / temp / window / headroom: eviction (``evict3r_jax.eviction``; a budget without a policy
+        runs ``evict3r``, neither keeps every token); ``budget`` as
         ``budgets.Budget.parse`` reads it: "0.3" (a fraction of the stream's length), "4000tok" (tokens per
         layer) or "512MB" (the whole cache). The cache is then sized by the budget, whatever the length.
     conf_percentile / conf_threshold: the merged point cloud's confidence filter (default: percentile 50).
@@ -603,6 +619,7 @@ def run_stream_to_dir(
     from evict3r_jax.budgets import Budget
     from evict3r_jax.eviction import POLICIES
 
+    policy = policy_for(policy, budget)
     if policy not in POLICIES:
         raise RunError(f"option --policy {policy}: choose one of {', '.join(sorted(POLICIES))}")
     budget_spec = None
@@ -614,7 +631,8 @@ def run_stream_to_dir(
         except ValueError as error:
             raise RunError(f"option --budget {budget}: {error}") from error
     elif budget is not None:
-        raise RunError("option --budget: give an eviction --policy too (policy 'none' keeps every token)")
+        raise RunError(f"option --budget {budget}: policy 'none' keeps every token, so it takes no budget "
+                       "(leave --policy out for the default evict3r)")
     if policy == "none" and capacity_frames is None:
         if n_frames is None:
             raise RunError(f"video {source.description} does not say how many frames it has: pass --max-frames "
@@ -698,9 +716,10 @@ def run_stream_to_dir(
     }
     summary_path = out_dir / SUMMARY_JSON
     eio.write_json(summary_path, summary)  # a run killed outright still leaves "completed": false behind
-    logger.info("streaming %s frames of %dx%d from %s into %s (preset %s, cache of %d frames, %s)",
-                "?" if n_frames is None else n_frames, width, height, source.description, out_dir,
-                loaded.config_name, capacity_frames, _gib(cache_parts["total"]))
+    logger.info("streaming %s frames of %dx%d from %s into %s (preset %s, %s)", "?" if n_frames is None else n_frames,
+                width, height, source.description, out_dir, loaded.config_name,
+                describe_cache(policy, budget, capacity_frames, summary["cache"]["capacity_tokens_per_layer"],
+                               cache_parts["total"]))
 
     writer = _Writer()
     latencies, read_ms = [], []

@@ -509,7 +509,7 @@ def test_run_with_an_eviction_budget_holds_it(capsys, tmp_path, example_input):
     (["--policy", "evict3r"], "needs --budget"),
     (["--policy", "evict3r", "--budget", "lots"], "option --budget lots"),
     (["--policy", "evict3r", "--budget", "10tok"], "hard-protected"),
-    (["--budget", "0.5"], "give an eviction --policy"),
+    (["--policy", "none", "--budget", "0.5"], "takes no budget"),
     (["--policy", "lru", "--budget", "0.5"], "option --policy lru"),
 ])
 def test_impossible_budgets_are_refused(capsys, tmp_path, example_input, argv, needle):
