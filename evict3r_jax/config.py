@@ -41,6 +41,41 @@ class DinoConfig:
 
 
 @dataclass(frozen=True)
+class TrackConfig:
+    """The track head (upstream ``TrackHead``: a DPT feature extractor and ``BaseTrackerPredictor``).
+
+    Attributes:
+      features: feature-map channels (the DPT ``features`` and the tracker's ``latent_dim``).
+      out_channels, layers: the feature extractor's DPT ``out_channels`` and ``intermediate_layer_idx``.
+      iterations: refinement iterations (``TrackHead.iters``).
+      stride: the tracker's coordinate stride (the feature maps are at half resolution).
+      corr_levels, corr_radius: correlation pyramid levels (2x2 average pooling each) and window radius.
+      hidden_size, depth, num_heads, mlp_ratio, num_virtual_tracks: the EfficientUpdateFormer (``depth`` time
+        blocks, each followed by a space block through the virtual tracks).
+      max_scale: the flow scale of the tracker's flow features.
+    """
+
+    features: int = 128
+    out_channels: tuple[int, int, int, int] = (256, 512, 1024, 1024)
+    layers: tuple[int, int, int, int] = (4, 11, 17, 23)
+    iterations: int = 4
+    stride: int = 2
+    corr_levels: int = 7
+    corr_radius: int = 4
+    hidden_size: int = 384
+    depth: int = 6
+    num_heads: int = 8
+    mlp_ratio: float = 4.0
+    num_virtual_tracks: int = 64
+    max_scale: float = 518.0
+
+    @property
+    def transformer_dim(self) -> int:
+        """flow embedding (features + 4) + correlation features + track features."""
+        return 3 * self.features + 4
+
+
+@dataclass(frozen=True)
 class ModelConfig:
     """StreamVGGT architecture.
 
@@ -52,8 +87,8 @@ class ModelConfig:
       rope_freq: 2D RoPE base frequency.
       camera_trunk_depth, camera_num_heads, camera_mlp_ratio, camera_iterations: the camera head.
       dpt_features, dpt_out_channels, dpt_layers: the DPT heads (``dpt_layers`` = intermediate_layer_idx).
-      with_track_head: whether checkpoints of this architecture carry ``track_head.*`` keys (not ported; the
-        converter reports them as unused).
+      with_track_head: whether the model has the track head (``track`` gives its sizes); checkpoints of an
+        architecture without it carry no ``track_head.*`` keys.
     """
 
     patch_size: int = 14
@@ -73,8 +108,12 @@ class ModelConfig:
     dpt_out_channels: tuple[int, int, int, int] = (256, 512, 1024, 1024)
     dpt_layers: tuple[int, int, int, int] = (4, 11, 17, 23)
     with_track_head: bool = True
+    track: TrackConfig = TrackConfig()
 
     def __post_init__(self):
+        if isinstance(self.track, dict):  # a config read back from JSON (checkpoint metadata)
+            fields = {k: tuple(v) if isinstance(v, list) else v for k, v in self.track.items()}
+            object.__setattr__(self, "track", TrackConfig(**fields))
         if self.patch_embed not in ("dinov2", "conv"):
             raise ValueError(f"patch_embed must be 'dinov2' or 'conv', got {self.patch_embed!r}")
         if self.patch_embed == "dinov2":
@@ -86,6 +125,12 @@ class ModelConfig:
             raise ValueError("aggregator head_dim must be an integer divisible by 4 (2D RoPE)")
         if any(not 0 <= i < self.depth for i in self.dpt_layers):
             raise ValueError(f"dpt_layers {self.dpt_layers} out of range for depth {self.depth}")
+        if self.with_track_head:
+            t = self.track
+            if any(not 0 <= i < self.depth for i in t.layers):
+                raise ValueError(f"track.layers {t.layers} out of range for depth {self.depth}")
+            if t.hidden_size % t.num_heads or t.features % 4:
+                raise ValueError("track.hidden_size must be a multiple of track.num_heads and track.features of 4")
 
     @property
     def num_special_tokens(self) -> int:
@@ -102,8 +147,10 @@ class ModelConfig:
 
     @property
     def collected_layers(self) -> tuple[int, ...]:
-        """Aggregator layers whose outputs the heads read (DPT levels and the last layer for the camera)."""
-        return tuple(sorted(set(self.dpt_layers) | {self.depth - 1}))
+        """Aggregator layers whose outputs the heads read (DPT levels, the last layer for the camera and the
+        track head's feature-extractor levels)."""
+        track = set(self.track.layers) if self.with_track_head else set()
+        return tuple(sorted(set(self.dpt_layers) | {self.depth - 1} | track))
 
     def replace(self, **changes) -> "ModelConfig":
         return dataclasses.replace(self, **changes)
@@ -138,6 +185,13 @@ def tiny_dino() -> ModelConfig:
     )
 
 
+def tiny_track() -> ModelConfig:
+    """``tiny`` with a small track head (3 correlation levels, so images from 56x56 up work)."""
+    return tiny().replace(with_track_head=True, track=TrackConfig(
+        features=16, out_channels=(8, 16, 32, 32), layers=(0, 1, 2, 3), corr_levels=3, hidden_size=32, depth=2,
+        num_heads=2, num_virtual_tracks=8))
+
+
 def mid() -> ModelConfig:
     """A mid-size random-init preset for CPU benchmarks at 518x392 (DINOv2-S width, reduced depth)."""
     return ModelConfig(
@@ -148,7 +202,21 @@ def mid() -> ModelConfig:
     )
 
 
-PRESETS = {"streamvggt_1b": streamvggt_1b, "tiny": tiny, "tiny_dino": tiny_dino, "mid": mid}
+PRESETS = {"streamvggt_1b": streamvggt_1b, "tiny": tiny, "tiny_dino": tiny_dino, "tiny_track": tiny_track,
+           "mid": mid}
+
+
+def small() -> ModelConfig:
+    """The preset trained on generated scenes and shipped in the package (``evict3r_jax.pretrained``):
+    1.4M parameters, conv patch embed, trained at 112x84 (see README, Training)."""
+    return ModelConfig(
+        embed_dim=64, depth=4, num_heads=4, patch_embed="conv", dino=None,
+        camera_trunk_depth=2, camera_num_heads=4,
+        dpt_features=32, dpt_out_channels=(16, 32, 64, 64), dpt_layers=(0, 1, 2, 3), with_track_head=False,
+    )
+
+
+PRESETS["small"] = small
 
 
 def preset(name: str) -> ModelConfig:

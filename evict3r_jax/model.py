@@ -20,21 +20,23 @@ from jaxtyping import Array, Float
 
 from evict3r_jax import aggregator, geometry
 from evict3r_jax.config import ModelConfig
-from evict3r_jax.heads import camera, dpt
+from evict3r_jax.heads import camera, dpt, track
 
 
 class StreamVGGT(nnx.Module):
-    """Parameter container; names follow the upstream module tree (no track head: not ported)."""
+    """Parameter container; names follow the upstream module tree (the track head when cfg.with_track_head)."""
 
     def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
         self.aggregator = aggregator.Aggregator(cfg, rngs=rngs)
         self.camera_head = camera.CameraHead(cfg, rngs=rngs)
         self.depth_head = dpt.DPTHead(cfg, output_dim=2, rngs=rngs)
         self.point_head = dpt.DPTHead(cfg, output_dim=4, rngs=rngs)
+        if cfg.with_track_head:
+            self.track_head = track.TrackHead(cfg, rngs=rngs)
 
 
 STACKED_GROUPS = ("aggregator/frame_blocks/", "aggregator/global_blocks/", "aggregator/patch_embed/blocks/",
-                  "camera_head/trunk/")
+                  "camera_head/trunk/", *track.STACKED_GROUPS)
 
 
 def init_params(cfg: ModelConfig, seed: int = 0) -> dict:
@@ -109,13 +111,15 @@ def camera_outputs(pose_enc: Float[Array, "... 9"], image_hw: tuple[int, int]) -
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "collect"))
-def forward(params: dict, images: Float[Array, "b s h w 3"], *, cfg: ModelConfig,
-            collect: tuple[int, ...] | None = None) -> dict:
+def forward(params: dict, images: Float[Array, "b s h w 3"], query_points: Float[Array, "b q 2"] | None = None,
+            *, cfg: ModelConfig, collect: tuple[int, ...] | None = None) -> dict:
     """Clip forward (upstream ``StreamVGGT.forward``). Outputs have leading [b, s] axes:
 
     depth [h, w], depth_conf [h, w], world_points [h, w, 3], world_points_conf [h, w], pose_enc [9],
     extrinsic [3, 4] (camera-from-world), intrinsic [3, 3]; plus ``pose_enc_iterations`` [iters, b, s, 9] and
     ``layers`` [len(collect), b, s, p, 2*embed] (the aggregator outputs of the collected layers).
+    With ``query_points`` (pixel x, y in frame 0; needs cfg.with_track_head): ``track`` [b, s, q, 2],
+    ``track_vis`` and ``track_conf`` [b, s, q], ``track_iterations`` [iters, b, s, q, 2].
     """
     b, s, h, w, _ = images.shape
     collect = cfg.collected_layers if collect is None else tuple(collect)
@@ -126,4 +130,11 @@ def forward(params: dict, images: Float[Array, "b s h w 3"], *, cfg: ModelConfig
     encs, _ = camera.camera_head(params["camera_head"], cfg, last, camera.clip_trunk_attention(s), None)
     flat = layer_out.reshape(len(collect), b * s, *layer_out.shape[3:])
     dense = {k: v.reshape(b, s, *v.shape[1:]) for k, v in dense_heads(params, cfg, flat, collect, (h, w)).items()}
-    return {**dense, **camera_outputs(encs[-1], (h, w)), "pose_enc_iterations": encs, "layers": layer_out}
+    tracks = {}
+    if query_points is not None:
+        if not cfg.with_track_head:
+            raise ValueError("query_points given but the config has no track head (with_track_head=False)")
+        tracks = track.track_head(params["track_head"], cfg, track.level_tokens_from(flat, collect, cfg), (h, w),
+                                  jnp.asarray(query_points, jnp.float32), b)
+    return {**dense, **camera_outputs(encs[-1], (h, w)), "pose_enc_iterations": encs, "layers": layer_out,
+            **tracks}

@@ -30,10 +30,21 @@ def test_real_checkpoint_layout_maps_completely_without_allocating():
     assert all(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree_util.tree_leaves(target))
     report, placements = plan(shapes, target)
     assert report.ok, report.summary()
-    assert report.mapped == 1403 and len(report.skipped) == 394
-    assert all(k.startswith("track_head.") for k in report.skipped)
-    # Everything but the track head: 1,256,537,516 - 65,941,396 track-head parameters.
-    assert model.count_params(target) == 1_256_537_516 - 65_941_396
+    assert report.mapped == 1797 and not report.skipped
+    assert sum(k.startswith("track_head.") for k, *_ in placements) == 394
+    assert model.count_params(target) == 1_256_537_516
+    assert model.count_params(target["track_head"]) == 65_941_396
+
+
+def test_real_layout_without_the_track_head_loads_into_a_config_without_it_and_not_the_other_way():
+    shapes = real_layout()
+    no_track = {k: v for k, v in shapes.items() if not k.startswith("track_head.")}
+    report, _ = plan(no_track, model.abstract_params(config.streamvggt_1b().replace(with_track_head=False)))
+    assert report.ok and report.mapped == 1403, report.summary()
+    report, _ = plan(no_track, model.abstract_params(config.streamvggt_1b()))
+    assert not report.ok and len(report.unfilled) > 0
+    assert any(u.startswith("track_head/tracker/updateformer/time_blocks/attn/in_proj/kernel")
+               for u in report.unfilled)
 
 
 @pytest.fixture(scope="module")
@@ -66,10 +77,19 @@ def test_refuses_a_checkpoint_of_another_config(tiny_sd):
         convert_state_dict(sd, config.tiny().replace(depth=3, dpt_layers=(0, 1, 2, 2)))
 
 
-def test_track_head_keys_are_reported_not_dropped(tiny_sd):
+def test_track_head_keys_are_refused_by_a_config_without_the_track_head(tiny_sd):
     cfg, sd = tiny_sd
-    _, report = convert_state_dict({**sd, "track_head.tracker.fmap_norm.weight": np.ones(128)}, cfg)
-    assert report.skipped == ["track_head.tracker.fmap_norm.weight"]
+    with pytest.raises(ConversionError, match="track_head.tracker.fmap_norm.weight -> track_head/tracker/fmap_norm"):
+        convert_state_dict({**sd, "track_head.tracker.fmap_norm.weight": np.ones(128)}, cfg)
+
+
+def test_one_missing_tracker_block_layer_is_refused():
+    shapes = real_layout()
+    del shapes["track_head.tracker.updateformer.space_virtual2point_blocks.3.cross_attn.in_proj_weight"]
+    report, _ = plan(shapes, model.abstract_params(config.streamvggt_1b()))
+    assert not report.ok
+    assert "track_head/tracker/updateformer/space_virtual2point_blocks/cross_attn/in_proj/kernel layers [3]" \
+        in report.unfilled
 
 
 def test_orbax_round_trip_restores_against_abstract_target(tmp_path, tiny_sd):

@@ -7,7 +7,8 @@ Layouts say how a torch tensor becomes the JAX leaf:
   linear          torch (out, in)            -> (in, out)
   conv            torch OIHW                 -> HWIO
   conv_transpose  torch IOHW (ConvTranspose) -> (kh, kw, in, out)
-  skip            recognised but not ported (the track head); reported, never silently dropped
+Every key of the real checkpoint (1797, the track head's 394 included) has a rule; a key whose target leaf the
+config lacks (e.g. ``track_head.*`` for a config with ``with_track_head=False``) is refused as unmapped.
 """
 
 from __future__ import annotations
@@ -71,6 +72,46 @@ def _dpt_rules(head: str) -> list[Rule]:
     ]
 
 
+# Parts of the tracker's attention blocks (torch nn.MultiheadAttention packs q, k, v in in_proj_weight).
+_TRACK_BLOCK_PARTS = [
+    (r"(?P<m>norm1|norm2|norm_context)\.weight", "{m}/scale", "copy"),
+    (r"(?P<m>norm1|norm2|norm_context)\.bias", "{m}/bias", "copy"),
+    (r"(?P<a>attn|cross_attn)\.in_proj_weight", "{a}/in_proj/kernel", "linear"),
+    (r"(?P<a>attn|cross_attn)\.in_proj_bias", "{a}/in_proj/bias", "copy"),
+    (r"(?P<a>attn|cross_attn)\.out_proj\.weight", "{a}/out_proj/kernel", "linear"),
+    (r"(?P<a>attn|cross_attn)\.out_proj\.bias", "{a}/out_proj/bias", "copy"),
+    (r"mlp\.(?P<m>fc[12])\.weight", "mlp/{m}/kernel", "linear"),
+    (r"mlp\.(?P<m>fc[12])\.bias", "mlp/{m}/bias", "copy"),
+]
+
+_T = r"track_head\.tracker"
+_U = r"track_head\.tracker\.updateformer"
+_TRACK_RULES = [
+    *_dpt_rules("track_head.feature_extractor"),  # a DPT without output_conv2 (its rules then match nothing)
+    Rule(rf"{_T}\.query_ref_token", "track_head/tracker/query_ref_token", "copy"),
+    Rule(rf"{_T}\.(?P<m>corr_mlp\.fc[12])\.weight", "track_head/tracker/{m}/kernel", "linear"),
+    Rule(rf"{_T}\.(?P<m>corr_mlp\.fc[12])\.bias", "track_head/tracker/{m}/bias", "copy"),
+    Rule(rf"{_T}\.(?P<m>fmap_norm|ffeat_norm)\.weight", "track_head/tracker/{m}/scale", "copy"),
+    Rule(rf"{_T}\.(?P<m>fmap_norm|ffeat_norm)\.bias", "track_head/tracker/{m}/bias", "copy"),
+    # upstream Sequential(Linear[, GELU]): the Linear is item 0.
+    Rule(rf"{_T}\.(?P<m>ffeat_updater|vis_predictor|conf_predictor)\.0\.weight", "track_head/tracker/{m}/kernel",
+         "linear"),
+    Rule(rf"{_T}\.(?P<m>ffeat_updater|vis_predictor|conf_predictor)\.0\.bias", "track_head/tracker/{m}/bias",
+         "copy"),
+    Rule(rf"{_U}\.virual_tracks", "track_head/tracker/updateformer/virual_tracks", "copy"),
+    Rule(rf"{_U}\.(?P<m>input_norm|output_norm)\.weight", "track_head/tracker/updateformer/{m}/scale", "copy"),
+    Rule(rf"{_U}\.(?P<m>input_norm|output_norm)\.bias", "track_head/tracker/updateformer/{m}/bias", "copy"),
+    Rule(rf"{_U}\.(?P<m>input_transform|flow_head)\.weight", "track_head/tracker/updateformer/{m}/kernel",
+         "linear"),
+    Rule(rf"{_U}\.(?P<m>input_transform|flow_head)\.bias", "track_head/tracker/updateformer/{m}/bias", "copy"),
+    *[Rule(rf"{_U}\.(?P<f>{family})\.(?P<layer>\d+)\.{part}", f"track_head/tracker/updateformer/{{f}}/{target}",
+           layout)
+      for family in ("time_blocks", "space_virtual_blocks", "space_point2virtual_blocks",
+                     "space_virtual2point_blocks")
+      for part, target, layout in _TRACK_BLOCK_PARTS],
+]
+
+
 RULES: list[Rule] = [
     Rule(r"aggregator\.(?P<m>camera_token|register_token)", "aggregator/{m}", "copy"),
     Rule(r"aggregator\.patch_embed\.(?P<m>cls_token|pos_embed|register_tokens|mask_token)",
@@ -96,7 +137,7 @@ RULES: list[Rule] = [
     Rule(r"camera_head\.poseLN_modulation\.1\.bias", "camera_head/poseLN_modulation/bias", "copy"),
     *_dpt_rules("depth_head"),
     *_dpt_rules("point_head"),
-    Rule(r"track_head\..+", "", "skip"),
+    *_TRACK_RULES,
 ]
 
 
