@@ -3,7 +3,7 @@
     evict3r-jax run INPUT --out DIR [options]       stream a folder of images, a glob or a video
     evict3r-jax run --example --out DIR             the built-in synthetic room (README's main command)
     evict3r-jax convert IN OUT [--preset NAME]      torch checkpoint -> orbax directory
-    evict3r-jax benchmark ...                       when evict3r_jax/benchmark.py exists (its main(argv))
+    evict3r-jax benchmark ...                       when evict3r_jax/benchmarks/streaming.py exists (its main(argv))
     evict3r-jax eval ...                            when evict3r_jax/eval/cli.py exists (its main(argv))
 
 Exit codes: 0 done; 2 bad input or options (the message names the file or option; the traceback only with
@@ -26,8 +26,8 @@ LOG_LEVELS = ("debug", "info", "warning", "error")
 # Sub-commands others provide: name -> (module with main(argv) -> int | None, one-line help). Each is listed
 # and forwarded to only when its module exists, and parses its own arguments.
 EXTERNAL_COMMANDS = {
-    "benchmark": ("evict3r_jax.benchmark", "streaming-step latency against upstream (see its --help)"),
-    "benchmark-cache": ("evict3r_jax.benchmark_eviction", "cache memory and latency against frames, per policy "
+    "benchmark": ("evict3r_jax.benchmarks.streaming", "streaming-step latency against upstream (see its --help)"),
+    "benchmark-cache": ("evict3r_jax.benchmarks.cache", "cache memory and latency against frames, per policy "
                         "and budget, and against the official Evict3R code (see its --help)"),
     "eval": ("evict3r_jax.eval.runner", "evaluate on the paper's benchmarks (see its --help)"),
 }

@@ -1,10 +1,11 @@
-"""Smoke tests of evict3r_jax.benchmark on the tiny preset (nothing is timed against a bound)."""
+"""Smoke tests of evict3r_jax.benchmarks.streaming on the tiny preset (nothing is timed against a bound)."""
 
 import json
 
 import pytest
 
-from evict3r_jax import benchmark, config
+from evict3r_jax import config
+from evict3r_jax.benchmarks import streaming as benchmark
 
 
 def test_benchmark_jax_only_runs_and_prints_a_table(capsys, tmp_path):

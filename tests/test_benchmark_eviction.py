@@ -1,4 +1,4 @@
-"""Smoke tests of evict3r_jax.benchmark_eviction on the tiny preset, 3 frames (nothing is timed against a bound)."""
+"""Smoke tests of evict3r_jax.benchmarks.cache on the tiny preset, 3 frames (nothing is timed against a bound)."""
 
 import json
 import math
@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from evict3r_jax import benchmark_eviction as be
+from evict3r_jax.benchmarks import cache as be
 from evict3r_jax import config
 
 H, W, FRAMES, P = 28, 42, 3, 0.5

@@ -2,7 +2,7 @@
 
     evict3r-jax benchmark                          # config.mid() at 518 wide x 392 high, 8 frames, JAX only
     STREAMVGGT_SRC=/path/StreamVGGT/src evict3r-jax benchmark       # ... and upstream torch on the same weights
-    python -m evict3r_jax.benchmark --upstream-src /path/StreamVGGT/src --threads 2
+    python -m evict3r_jax.benchmarks.streaming --upstream-src /path/StreamVGGT/src --threads 2
 
 What is timed:
   * JAX: the step is compiled ahead of time (``lower`` and ``compile`` reported separately), run once untimed on a

@@ -1,9 +1,9 @@
 """Eviction benchmark: KV-cache memory and per-frame latency against frames, with and without a budget.
 
-    python -m evict3r_jax.benchmark_eviction                      # config.mid() at 518 wide x 392 high, 4 and 8 frames
-    python -m evict3r_jax.benchmark_eviction --full               # frames 8,16,32,64, P 0.5,0.3,0.1 (an hour or more)
-    python -m evict3r_jax.benchmark_eviction --exact-scores off   # ... and the cost of the statistic (policy window)
-    python -m evict3r_jax.benchmark_eviction --ev-src SCRATCH/src --ev-frames 8,16   # ... and the official Evict3R code
+    python -m evict3r_jax.benchmarks.cache                      # config.mid() at 518 wide x 392 high, 4 and 8 frames
+    python -m evict3r_jax.benchmarks.cache --full               # frames 8,16,32,64, P 0.5,0.3,0.1 (an hour or more)
+    python -m evict3r_jax.benchmarks.cache --exact-scores off   # ... and the cost of the statistic (policy window)
+    python -m evict3r_jax.benchmarks.cache --ev-src SCRATCH/src --ev-frames 8,16   # ... and the official Evict3R code
 
 Tables (every figure measured in this one run; ratios are against rows of the same run):
   1. Memory against frames for policy ``none`` (capacity = the stream length) and ``evict3r`` at
@@ -163,7 +163,7 @@ def make_params(cfg, seed: int, ev_src: str | None, workdir: str) -> tuple[str, 
 
         save_params(model.init_params(cfg, seed), params_path)
         return params_path, None, f"model.init_params(seed={seed})"
-    from evict3r_jax import benchmark
+    from evict3r_jax.benchmarks import streaming as benchmark
 
     with contextlib.redirect_stdout(sys.stderr):
         torch_model = benchmark.build_upstream_model(ev_src, cfg, seed)
@@ -243,7 +243,8 @@ def child_torch(spec: dict) -> dict:
         torch.set_num_interop_threads(1)
     except RuntimeError:
         pass
-    from evict3r_jax import benchmark, config
+    from evict3r_jax import config
+    from evict3r_jax.benchmarks import streaming as benchmark
 
     rss_imports = current_rss_mb()
     cfg = config.preset(spec["preset"])
@@ -306,7 +307,7 @@ def run_child(spec: dict, workdir: str, label: str, log=print) -> dict:
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     t = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "evict3r_jax.benchmark_eviction", "--child", spec_path],
+    proc = subprocess.run([sys.executable, "-m", "evict3r_jax.benchmarks.cache", "--child", spec_path],
                           env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     wall = time.perf_counter() - t
     if proc.returncode != 0:
@@ -601,7 +602,7 @@ def _jsonable(r: dict) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m evict3r_jax.benchmark_eviction",
+    ap = argparse.ArgumentParser(prog="python -m evict3r_jax.benchmarks.cache",
                                  description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     ap.add_argument("--child", help=argparse.SUPPRESS)
