@@ -1,4 +1,4 @@
-"""The ``evict3r-jax`` command line: argument parsing and error reporting only (the jobs live in runner.py).
+"""The ``evict3r-jax`` command line: argument parsing and error reporting only (the jobs live in runner/).
 
     evict3r-jax run INPUT --out DIR [options]       stream a folder of images, a glob or a video
     evict3r-jax run --example --out DIR             the built-in synthetic room (README's main command)
@@ -103,7 +103,9 @@ def _integer(text: str) -> int:
 RUN_EXAMPLES = """examples:
   evict3r-jax run --example --out out/example                     # built-in synthetic room, random weights
   evict3r-jax run frames/ --out out/scene --budget 0.3            # a budget alone evicts with evict3r
-  evict3r-jax run video.mp4 --out out/video --max-frames 300 --capacity-frames 300
+  evict3r-jax run video.mp4 --out out/video --max-frames 300   # the full cache holds at most 300 frames
+  evict3r-jax run frames/ --out out/long --budget 0.3 --checkpoint-every 2   # save the state every 2 frames
+  evict3r-jax run --resume out/long                               # continue a killed run where it was saved
 """
 
 
@@ -123,7 +125,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--example", action="store_true", help="write the built-in synthetic room sequence (with its "
                      "ground truth) into OUT/input and run on it")
     run.add_argument("--example-frames", type=_integer, default=16, help="frames of --example (default 16)")
-    run.add_argument("--out", "-o", required=True, help="output folder")
+    run.add_argument("--out", "-o", help="output folder (required unless --resume)")
+    run.add_argument("--checkpoint-every", type=_integer, default=None, metavar="K", help="save the whole stream "
+                     "state every K frames into OUT/resume (atomically; removed when the run completes)")
+    run.add_argument("--resume", metavar="OUT", default=None, help="continue the killed run in OUT from its last "
+                     "saved state: the same input and options (leave them out, or give the saved values)")
     model = run.add_argument_group("model")
     model.add_argument("--checkpoint", help="an orbax directory made by `convert`, or a torch .pth/.safetensors "
                        "file (converted on the fly and cached); without one the model has RANDOM weights")
@@ -230,21 +236,44 @@ def enable_compilation_cache(cache_dir: str | None) -> str | None:
     return path
 
 
-def _cmd_run(args, parser) -> int:
+def _run_options(args) -> dict:
+    """The run options (``runner.RunOptions`` fields) from the parsed arguments."""
+    import dataclasses
+
+    from evict3r_jax.runner import RunOptions
+
+    return {field.name: getattr(args, field.name) for field in dataclasses.fields(RunOptions)}
+
+
+def explicit_run_options(argv: Sequence[str]) -> set[str]:
+    """The destinations of the ``run`` options written on the command line (not left at their defaults)."""
+    parser = build_parser()
+    run = parser._subparsers._group_actions[0].choices["run"]
+    for action in run._actions:
+        action.default = argparse.SUPPRESS
+    return set(vars(parser.parse_args(list(argv)))) - {"command"}
+
+
+def _cmd_run(args, parser, argv: Sequence[str]) -> int:
     from evict3r_jax import runner
 
-    if args.example == (args.input is not None):
-        parser.error("give INPUT or --example (one of them)")
     if not args.no_compilation_cache:
         enable_compilation_cache(args.cache_dir)
-    options = dict(
-        checkpoint=args.checkpoint, preset=args.preset, cache_dir=args.cache_dir, mode=args.mode, size=args.size,
-        stride=args.stride, max_frames=args.max_frames, dtype=args.dtype, camera_mode=args.camera_mode,
-        capacity_frames=args.capacity_frames, camera_capacity_frames=args.camera_capacity_frames,
-        policy=args.policy, budget=args.budget, temp=args.temp, window=args.window, headroom=args.headroom,
-        conf_percentile=args.conf_percentile, conf_threshold=args.conf_threshold, max_points=args.max_points,
-        glb=args.glb, progress=not args.quiet and sys.stderr is not None, seed=args.seed,
-    )
+    progress = not args.quiet and sys.stderr is not None
+    if args.resume is not None:
+        if args.example or (args.out is not None and args.out != args.resume):
+            parser.error("--resume OUT continues the run in OUT: give no --example, and no other --out")
+        explicit = explicit_run_options(argv)
+        given = {name: value for name, value in _run_options(args).items() if name in explicit}
+        summary = runner.resume_stream(args.resume, input=args.input, progress=progress,
+                                       checkpoint_every=args.checkpoint_every, **given)
+        _report(summary)
+        return EXIT_OK
+    if args.example == (args.input is not None):
+        parser.error("give INPUT or --example (one of them)")
+    if args.out is None:
+        parser.error("the following arguments are required: --out")
+    options = dict(_run_options(args), progress=progress, checkpoint_every=args.checkpoint_every)
     if args.example:
         summary = runner.run_example(args.out, n_frames=args.example_frames, **options)
     else:
@@ -259,6 +288,8 @@ def _report(summary: dict):
     timing = summary.get("timing", {})
     outputs = summary.get("outputs", {})
     state = "done" if summary.get("completed") else f"STOPPED at frame {summary.get('stopped_at')}"
+    if summary.get("resumed"):
+        state += f" (resumed at frame {summary['resumed']['from_frame']})"
     lines = [f"{state}: {summary.get('frames', 0)} frames of {summary['input']['image_width']}x"
              f"{summary['input']['image_height']} -> {out}"]
     mean = timing.get("latency_ms_mean")
@@ -319,26 +350,30 @@ def _partial_note(error: BaseException) -> str:
     summary = getattr(error, "summary", None)
     if not isinstance(summary, dict):
         return ""
-    return (f"\n  stopped at frame {summary.get('stopped_at')}; the {summary.get('frames', 0)} frames before it and "
+    note = (f"\n  stopped at frame {summary.get('stopped_at')}; the {summary.get('frames', 0)} frames before it and "
             f"the trajectory, point cloud and summary for them are in {summary.get('out_dir')}")
+    if summary.get("resume"):
+        note += (f"\n  the state after frame {summary['resume']['frames']} is saved: continue with "
+                 f"`{summary['resume']['command']}`")
+    return note
 
 
-def _dispatch(args, parser) -> int:
+def _dispatch(args, parser, argv: Sequence[str]) -> int:
     if args.command == "run":
-        return _cmd_run(args, parser)
+        return _cmd_run(args, parser, argv)
     if args.command == "convert":
         return _cmd_convert(args)
     parser.print_help(sys.stderr)
     return EXIT_USAGE
 
 
-def run_command(args, parser) -> int:
-    """Run a parsed command with the CLI's logging and error reporting."""
+def run_command(args, parser, argv: Sequence[str] = ()) -> int:
+    """Run a parsed command (from ``argv``) with the CLI's logging and error reporting."""
     level = args.log_level or ("warning" if getattr(args, "quiet", False) else "info")
     debug = level == "debug"
     with _Logging(level):
         try:
-            return _dispatch(args, parser)
+            return _dispatch(args, parser, argv)
         except KeyboardInterrupt as error:
             return _fail("interrupted" + _partial_note(error), error, debug, EXIT_INTERRUPTED)
         except _user_errors() as error:
@@ -361,16 +396,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help(sys.stderr)
         return EXIT_USAGE
-    return run_command(args, parser)
-
-
-def convert_main(argv: Sequence[str] | None = None, prog: str = "python -m weights_convert") -> int:
-    """``python -m weights_convert IN OUT [--preset NAME]``: the convert command on its own."""
-    parser = argparse.ArgumentParser(prog=prog, description=CONVERT_DESCRIPTION)
-    add_convert_arguments(parser)
-    args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
-    args.command = "convert"
-    return run_command(args, parser)
+    return run_command(args, parser, argv)
 
 
 if __name__ == "__main__":

@@ -291,7 +291,7 @@ def test_video_longer_than_the_capacity_stops_at_the_capacity(capsys, tmp_path, 
 
 
 def interrupt_at(monkeypatch, frame_index: int, error: BaseException):
-    real = runner.jitted_step
+    real = runner.pipeline.jitted_step
 
     def patched(cfg, camera_mode="upstream", policy="none"):
         step = real(cfg, camera_mode, policy)
@@ -308,7 +308,7 @@ def interrupt_at(monkeypatch, frame_index: int, error: BaseException):
 
         return step_that_fails
 
-    monkeypatch.setattr(runner, "jitted_step", patched)
+    monkeypatch.setattr(runner.pipeline, "jitted_step", patched)
 
 
 def check_partial(out: Path, kept: int):
@@ -514,3 +514,13 @@ def test_run_with_an_eviction_budget_holds_it(capsys, tmp_path, example_input):
 ])
 def test_impossible_budgets_are_refused(capsys, tmp_path, example_input, argv, needle):
     assert_refused(capsys, ["run", example_input, "--out", tmp_path / "o", *argv, *FAST], needle)
+
+
+def test_the_converter_does_not_import_the_tool():
+    """Imports go one way (DESIGN.md): the tool uses the converter, never the other way round."""
+    code = ("import sys, weights_convert, weights_convert.files, weights_convert.__main__; "
+            "print([m for m in sys.modules if m.startswith(('evict3r_jax.cli', 'evict3r_jax.runner'))])")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                            env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]"

@@ -14,18 +14,31 @@ import re
 import shlex
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from PIL import Image
 
 import goldens
 from evict3r_jax import cli, example, runner
+from evict3r_jax.budgets import Budget, bytes_per_slot, plan_cache
+from evict3r_jax.runner import pipeline
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE = 56                          # 56x42 frames: 17 tokens per frame in the tiny preset
 TINY = ["--size", str(SIZE), "--no-compilation-cache", "--max-frames", "4", "--example-frames", "4"]
-# Values meant for the real model, scaled to the tiny one (512MB would allocate a cache of ~470k tokens).
-SCALED_VALUES = {"512MB": "100KB"}
+BUDGET = 0.3                       # README's fraction; the byte budget below is scaled to the same capacity
+
+
+def tiny_bytes_budget() -> str:
+    """A byte budget whose cache has the capacity of --budget 0.3 over 4 frames: the same compiled step, and the
+    real-model 512MB would allocate a cache of ~470k tokens."""
+    cfg = runner.config_lib.tiny()
+    capacity = plan_cache(cfg, (42, SIZE), Budget.fraction(BUDGET, 4)).capacity
+    return f"{capacity * cfg.depth * bytes_per_slot(cfg, jnp.float32, jnp.float32)}B"
+
+
+SCALED_VALUES = {"512MB": tiny_bytes_budget()}
 PLACEHOLDERS = ("ROOT", "CKPT")    # a user's data: such lines run with --help
 CONSOLE_FAULTS = ("Traceback", "--- Logging error ---")
 
@@ -80,8 +93,17 @@ def write_video(path: Path, frames: Path):
         container.mux(stream.encode(None))
 
 
+def expanded(line: str) -> list[str]:
+    """A line with ``{a,b,c}`` alternatives, as one line per alternative."""
+    match = re.search(r"\{([^}]*)\}", line)
+    if match is None:
+        return [line]
+    return [line[:match.start()] + choice + line[match.end():] for choice in match.group(1).split(",")]
+
+
 def ordered(lines: list[str]) -> list[str]:
-    """Convert lines first: the run lines load what they write."""
+    """Alternatives expanded, convert lines first: the run lines load what they write."""
+    lines = [one for line in lines for one in expanded(line)]
     return sorted(dict.fromkeys(lines), key=lambda line: not line.startswith("evict3r-jax convert"))
 
 
@@ -91,30 +113,47 @@ def test_the_documented_lines_are_found():
     assert help_example_commands()
 
 
+def interrupted_at(frame_index: int):
+    """runner.pipeline.jitted_step whose step raises KeyboardInterrupt (Ctrl-C) at ``frame_index``."""
+    real = pipeline.jitted_step
+
+    def patched(cfg, camera_mode="upstream", policy="none"):
+        step = real(cfg, camera_mode, policy)
+
+        def step_until(params, state, frame):
+            if int(state.step) == frame_index:
+                raise KeyboardInterrupt
+            return step(params, state, frame)
+
+        return step_until
+
+    return patched
+
+
 def test_every_documented_command_runs_with_a_clean_console(scratch, monkeypatch, capsys):
+    """A line that saves resume points is interrupted at frame 3 (exit 130), so the --resume line after it has a
+    run to continue."""
     monkeypatch.chdir(scratch)
     for line in ordered(readme_tool_commands() + help_example_commands()):
         argv = tiny_argv(line)
-        try:
-            code = cli.main(argv)
-        except SystemExit as exit_info:   # --help
-            code = exit_info.code
+        interrupt = "--checkpoint-every" in argv
+        with monkeypatch.context() as patch:
+            if interrupt:
+                patch.setattr(pipeline, "jitted_step", interrupted_at(3))
+            try:
+                code = cli.main(argv)
+            except SystemExit as exit_info:   # --help
+                code = exit_info.code
         captured = capsys.readouterr()
         console = captured.out + captured.err
-        assert code == 0, (line, argv, console)
+        assert code == (130 if interrupt else 0), (line, argv, console)
+        if interrupt:
+            assert "evict3r-jax run --resume" in captured.err, console
+        if "--resume" in argv:
+            assert "resumed at frame 2" in captured.out, console
         for fault in CONSOLE_FAULTS:
             assert fault not in console, (line, argv, console)
-        if argv[0] == "run" and "--budget" in argv:   # a budget alone runs the default policy, and says so
+        if argv[0] == "run" and "--budget" in argv and not interrupt:   # a budget alone runs the default policy, and says so
             out = argv[argv.index("--out") + 1]
             summary = runner.eio.read_json(Path(out) / "summary.json")
             assert summary["model"]["policy"] == "evict3r" and "policy evict3r" in captured.out, console
-
-
-def test_a_budget_without_a_policy_runs_evict3r(tmp_path, capsys):
-    code = cli.main(["run", "--example", "--out", str(tmp_path / "out"), "--budget", "40tok", "--quiet", *TINY])
-    captured = capsys.readouterr()
-    assert code == 0, captured.err
-    summary = runner.eio.read_json(tmp_path / "out" / "summary.json")
-    assert summary["model"]["policy"] == "evict3r" and summary["model"]["budget"] == "40tok"
-    assert sum(summary["evicted_tokens_per_layer"]) > 0
-    assert re.search(r"policy evict3r, budget 40tok", captured.out), captured.out

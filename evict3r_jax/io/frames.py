@@ -47,18 +47,24 @@ def iter_frames(
     target: int = DEFAULT_TARGET_SIZE,
     stride: int = 1,
     max_frames: int | None = None,
+    start: int = 0,
 ) -> Iterator[Frame]:
     """Lazily yield preprocessed frames, one at a time (the sequence is never held in memory).
 
     input: a FrameSource or anything ``list_frames`` accepts.
     stride: keep every stride-th source frame; max_frames: stop after this many kept frames.
+    start: skip the first ``start`` kept frames without preprocessing them (a resumed stream); indices still
+        count from the source's first kept frame.
     Raises InputError (naming the file) for an unreadable frame or one whose size differs from the first.
     """
     _check_mode_and_target(mode, target)
     _check_stride_and_max(stride, max_frames)
     source = input if isinstance(input, FrameSource) else list_frames(input)
     first: tuple[tuple[int, int], str] | None = None
-    for index, (source_index, name, path, load) in enumerate(iter_source_images(source, stride, max_frames)):
+    if int(start) != start or start < 0:
+        raise InputError(f"option start must be an integer >= 0 (got {start!r})")
+    images = iter_source_images(source, stride, max_frames, start)
+    for index, (source_index, name, path, load) in enumerate(images, start):
         image = load()
         where = str(path) if source.kind == "images" else f"{source_index} of video {path}"
         if first is None:

@@ -190,11 +190,13 @@ def probe_video(path: Path) -> dict[str, Any]:
 
 
 def iter_video_images(
-    path: Path, stride: int = 1, max_frames: int | None = None
+    path: Path, stride: int = 1, max_frames: int | None = None, start: int = 0
 ) -> Iterator[tuple[int, Image.Image]]:
-    """Decode a video lazily. Yields (decoded frame number, RGB PIL image) for every ``stride``-th frame.
+    """Decode a video lazily. Yields (decoded frame number, RGB PIL image) for every ``stride``-th frame, from
+    the ``start``-th kept one on (``max_frames`` counts from the first kept frame, as without ``start``).
 
-    Frames between the kept ones are still decoded (inter-coded video needs them) but not converted.
+    Frames between the kept ones, and the kept ones before ``start``, are still decoded (inter-coded video needs
+    them; seeking lands on keyframes, not on exact frames) but not converted.
     The container is closed when the generator finishes or is closed early.
     """
     _check_stride_and_max(stride, max_frames)
@@ -214,8 +216,9 @@ def iter_video_images(
             for frame_number, video_frame in enumerate(container.decode(stream)):
                 if frame_number % stride:
                     continue
-                yield frame_number, video_frame.to_image()
                 kept += 1
+                if kept > start:
+                    yield frame_number, video_frame.to_image()
                 if max_frames is not None and kept >= max_frames:
                     return
         except av.FFmpegError as error:
@@ -252,17 +255,17 @@ def check_frame_sizes(source: FrameSource) -> tuple[int, int]:
 
 
 def iter_source_images(
-    source: FrameSource, stride: int, max_frames: int | None
+    source: FrameSource, stride: int, max_frames: int | None, start: int = 0
 ) -> Iterator[tuple[int, str, Path, Callable[[], Image.Image]]]:
-    """Yields (source index, name, file, loader) for every stride-th frame, at most max_frames of them, so that
-    images are decoded only when needed (a video is decoded as it is iterated)."""
+    """Yields (source index, name, file, loader) for every stride-th frame, at most max_frames of them, skipping
+    the first ``start``, so that images are decoded only when needed (a video is decoded as it is iterated)."""
     if source.kind == "images":
         selected = list(enumerate(source.paths))[::stride]
         if max_frames is not None:
             selected = selected[:max_frames]
-        for source_index, path in selected:
+        for source_index, path in selected[start:]:
             yield source_index, path.stem, path, (lambda p=path: load_image(p))
     else:
         path = source.video_path
-        for frame_number, image in iter_video_images(path, stride, max_frames):
+        for frame_number, image in iter_video_images(path, stride, max_frames, start):
             yield frame_number, f"{path.stem}_{frame_number:06d}", path, (lambda im=image: im)

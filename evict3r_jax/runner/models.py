@@ -1,0 +1,179 @@
+"""The weights of a run: a converted orbax directory, a torch file converted on the fly (and cached), or random."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from evict3r_jax import config as config_lib
+from evict3r_jax import io as eio
+from evict3r_jax.runner.options import DEFAULT_CACHE_DIR, RunError
+
+logger = logging.getLogger("evict3r_jax.runner")
+
+DEFAULT_PRESET_WITHOUT_CHECKPOINT = "tiny"
+DEFAULT_CONVERT_PRESET = "streamvggt_1b"
+TORCH_SUFFIXES = (".pth", ".pt", ".bin", ".safetensors")
+RANDOM_WEIGHTS_WARNING = (
+    "!!! RANDOM WEIGHTS !!! no checkpoint given: the model runs with RANDOM WEIGHTS, so depth, points and poses mean nothing "
+    "(convert one with `evict3r-jax convert checkpoints.pth DIR` and pass --checkpoint DIR)"
+)
+
+
+@dataclass
+class LoadedModel:
+    """Parameters with their config and where they came from."""
+
+    params: Any
+    cfg: config_lib.ModelConfig
+    config_name: str                       # a preset name, or "custom" for a checkpoint of another architecture
+    checkpoint: str | None                 # the path the user gave, None for random weights
+    converted_dir: str | None = None       # the orbax directory actually loaded (the cache entry for a .pth)
+    random_weights: bool = False
+    conversion: dict | None = None         # the converter's report when a torch file was converted now
+
+
+def _preset(name: str) -> config_lib.ModelConfig:
+    try:
+        return config_lib.preset(name)
+    except ValueError as error:
+        raise RunError(f"option --preset: {error}") from None
+
+
+def convert_torch_checkpoint(path: str | os.PathLike, cfg: config_lib.ModelConfig):
+    """A torch .pth/.safetensors file -> (params, report); RunError listing the offenders when it does not fit."""
+    from weights_convert import ConversionError
+    from weights_convert.files import convert_torch_file
+
+    try:
+        return convert_torch_file(path, cfg, list_all=logger.isEnabledFor(logging.DEBUG))
+    except ConversionError as error:
+        raise RunError(str(error)) from error
+
+
+def convert_checkpoint(source: str | os.PathLike, destination: str | os.PathLike,
+                       preset: str = DEFAULT_CONVERT_PRESET):
+    """Convert a torch checkpoint into an orbax directory (the ``convert`` command). Returns the report."""
+    from weights_convert import ConversionError
+    from weights_convert.files import convert_file
+
+    _preset(preset)
+    try:
+        report = convert_file(source, destination, preset, list_all=logger.isEnabledFor(logging.DEBUG))
+    except ConversionError as error:
+        raise RunError(str(error)) from error
+    logger.info("wrote %s (preset %s)", destination, preset)
+    return report
+
+
+def _cache_entry(path: Path, preset: str, cache_dir: Path) -> Path:
+    stat = path.stat()
+    key = f"{path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}|{preset}"
+    digest = hashlib.sha256(key.encode()).hexdigest()[:16]
+    return cache_dir / f"{path.stem}-{preset}-{digest}"
+
+
+def _load_orbax(directory: Path):
+    from weights_convert import load_checkpoint
+
+    try:
+        return load_checkpoint(directory)
+    except FileNotFoundError as error:
+        raise RunError(f"checkpoint {directory}: {error}") from error
+    except Exception as error:  # orbax reports missing/extra leaves and shape mismatches with many types
+        text = "\n".join(line for line in str(error).splitlines() if "partial_restore" not in line)
+        raise RunError(f"checkpoint {directory} does not match its config (missing, extra or misshapen "
+                       f"parameters; {type(error).__name__}):\n{text}") from error
+
+
+def resolve_config(checkpoint: str | os.PathLike | None = None, preset: str | None = None):
+    """(config, its name) that ``load_model`` will load, without loading any weights (cheap checks first)."""
+    from weights_convert.files import preset_name_of
+
+    if checkpoint is None:
+        name = preset or DEFAULT_PRESET_WITHOUT_CHECKPOINT
+        return _preset(name), name
+    path = Path(checkpoint).expanduser()
+    if not path.exists():
+        raise RunError(f"option --checkpoint: {path} does not exist")
+    if path.is_dir():
+        from weights_convert.checkpoint import CONFIG_FILE, config_from_dict
+
+        try:
+            cfg = config_from_dict(eio.read_json(path / CONFIG_FILE))
+        except FileNotFoundError:
+            raise RunError(f"option --checkpoint: {path} is not a checkpoint directory (no {CONFIG_FILE}; "
+                           "make one with `evict3r-jax convert`)") from None
+        except (ValueError, TypeError, KeyError) as error:
+            raise RunError(f"checkpoint {path}: {CONFIG_FILE} is not a valid config: {error}") from error
+        name = preset_name_of(cfg)
+        if preset is not None and _preset(preset) != cfg:
+            raise RunError(f"option --preset {preset}: checkpoint {path} holds a different architecture "
+                           f"({name}); leave --preset out to use the checkpoint's")
+        return cfg, name
+    if path.suffix.lower() not in TORCH_SUFFIXES:
+        raise RunError(f"option --checkpoint: {path} is neither a checkpoint directory nor a torch file "
+                       f"({', '.join(TORCH_SUFFIXES)})")
+    name = preset or DEFAULT_CONVERT_PRESET
+    return _preset(name), name
+
+
+def load_model(checkpoint: str | os.PathLike | None = None, preset: str | None = None,
+               cache_dir: str | os.PathLike | None = None, seed: int = 0) -> LoadedModel:
+    """Parameters for a run.
+
+    checkpoint: None (random weights of ``preset``, default "tiny"), an orbax directory written by ``convert``
+        (its config is used; a ``preset`` that disagrees is an error), or a torch .pth/.pt/.safetensors file,
+        converted onto ``preset`` (default streamvggt_1b) and cached under ``cache_dir`` keyed by the file's
+        path, size and mtime, so the next run loads the cached orbax directory.
+    """
+    cfg, name = resolve_config(checkpoint, preset)
+    if checkpoint is None:
+        from evict3r_jax import model
+
+        logger.warning("%s", RANDOM_WEIGHTS_WARNING)
+        return LoadedModel(model.init_params(cfg, seed=seed), cfg, name, None, random_weights=True)
+    path = Path(checkpoint).expanduser()
+    if path.is_dir():
+        params, cfg = _load_orbax(path)
+        logger.info("loaded checkpoint %s (%s)", path, name)
+        return LoadedModel(params, cfg, name, str(checkpoint), str(path))
+    cache_root = Path(cache_dir if cache_dir is not None else DEFAULT_CACHE_DIR).expanduser()
+    entry = _cache_entry(path, name, cache_root)
+    from weights_convert.checkpoint import CONFIG_FILE
+
+    if (entry / CONFIG_FILE).exists():
+        logger.info("using the converted copy of %s in %s", path, entry)
+        params, cfg = _load_orbax(entry)
+        return LoadedModel(params, cfg, name, str(checkpoint), str(entry))
+    logger.info("converting %s onto preset %s (cached in %s)", path, name, entry)
+    params, report = convert_torch_checkpoint(path, cfg)
+    from weights_convert.files import describe_report, report_dict
+
+    logger.info("%s", describe_report(report))
+    _cache_conversion(params, cfg, entry)
+    return LoadedModel(params, cfg, name, str(checkpoint), str(entry), conversion=report_dict(report))
+
+
+def _cache_conversion(params, cfg: config_lib.ModelConfig, entry: Path) -> None:
+    """Save a conversion as ``entry``, atomically: a half-written conversion is never taken for a cached one."""
+    from weights_convert import save_checkpoint
+
+    staging = None
+    try:
+        entry.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{entry.name}.", dir=entry.parent))
+        save_checkpoint(staging, params, cfg)
+        os.replace(staging, entry)
+        staging = None
+    except Exception as error:  # noqa: BLE001 - the run goes on with the params in memory
+        logger.warning("could not cache the converted checkpoint in %s: %s", entry, error)
+    finally:
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)

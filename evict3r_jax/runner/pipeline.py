@@ -1,0 +1,414 @@
+"""A run as four named steps, each callable on its own (a notebook can stop after any of them):
+
+    run = set_up(input, out_dir, RunOptions(...))   # open the input, plan the cache, load the model, start summary
+    result = stream(run)                            # frames through the jitted step, each written as it comes
+    summary = finish(run, result)                   # point cloud, trajectory, intrinsics, summary.json
+
+``run_stream_to_dir`` is the three in a row; ``resume_stream`` continues a killed run from its last resume point.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import logging
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from evict3r_jax import config as config_lib
+from evict3r_jax import io as eio
+from evict3r_jax.runner import outputs as out
+from evict3r_jax.runner import resume as resume_lib
+from evict3r_jax.runner.models import RANDOM_WEIGHTS_WARNING, LoadedModel, load_model, resolve_config
+from evict3r_jax.runner.options import OUTPUT_ONLY_OPTIONS, RunError, RunOptions, check_options, point_filter
+from evict3r_jax.runner.plan import (CachePlan, OpenedInput, cache_bytes_by_part, describe_cache, open_input,
+                                     plan_cache, tree_bytes)
+
+logger = logging.getLogger("evict3r_jax.runner")
+
+_STEP_FUNCTIONS: dict = {}
+
+
+def jitted_step(cfg: config_lib.ModelConfig, camera_mode: str = "upstream", policy: str = "none"):
+    """``stream.make_step(cfg, policy=..., camera_mode=...)``, memoised per process: a second run of the same
+    config and image size (a notebook, the tests) reuses the compiled program instead of compiling it again."""
+    from evict3r_jax import stream as stream_lib
+
+    key = (cfg, camera_mode, policy, stream_lib.make_step)  # a replaced make_step (tests) gets its own entry
+    if key not in _STEP_FUNCTIONS:
+        _STEP_FUNCTIONS[key] = stream_lib.make_step(cfg, policy=policy, camera_mode=camera_mode)
+    return _STEP_FUNCTIONS[key]
+
+
+@dataclass
+class Run:
+    """A run set up and ready to stream: nothing is allocated on the device yet."""
+
+    out_dir: Path
+    opened: OpenedInput
+    plan: CachePlan
+    abstract_state: Any            # the stream state's ShapeDtypeStructs
+    loaded: LoadedModel
+    summary: dict                  # summary.json as it stands
+    started_at: float
+    example: dict | None = None    # run_example's record of the generated input
+
+    def identity(self) -> dict:
+        """What a resumed run must share with this one besides its options: the input's files and the model."""
+        model = {"config_name": self.loaded.config_name,
+                 "config": json.loads(json.dumps(dataclasses.asdict(self.loaded.cfg)))}
+        return {"input": self.opened.fingerprint(), "model": model}
+
+
+@dataclass
+class StreamStart:
+    """Where a stream starts: frame 0 of a fresh state, or a resume point's state and progress."""
+
+    state: Any = None
+    done: list = field(default_factory=list)           # FrameRecords of the frames already written
+    latencies: list = field(default_factory=list)
+    read_ms: list = field(default_factory=list)
+    totals: out.StatsTotals = field(default_factory=out.StatsTotals)
+
+
+@dataclass
+class StreamResult:
+    done: list                     # FrameRecords of the frames written, a prefix of the stream
+    latencies: list
+    read_ms: list
+    totals: out.StatsTotals
+    compile_s: float | None
+    error: BaseException | None    # what stopped the stream early, re-raised by finish()
+
+
+def set_up(input: str | os.PathLike, out_dir: str | os.PathLike, options: RunOptions,
+           model: LoadedModel | None = None, example: dict | None = None, expect: dict | None = None) -> Run:
+    """Check the options, open the input, plan the cache, load the model; then create ``out_dir`` and write
+    summary.json with ``"completed": false``. ``expect``: a resume point's identity, refused (before anything
+    is written) when the input or the model differs."""
+    started_at = time.time()
+    check_options(options)
+    out_dir = Path(out_dir).expanduser()
+    if out_dir.exists() and not out_dir.is_dir():
+        raise RunError(f"option --out: {out_dir} exists and is not a directory")
+    opened = open_input(input, options)
+    cfg = model.cfg if model is not None else resolve_config(options.checkpoint, options.preset)[0]
+    plan, abstract_state = plan_cache(opened, options, cfg)
+    loaded = model if model is not None else load_model(options.checkpoint, options.preset, options.cache_dir,
+                                                        options.seed)
+    run = Run(out_dir, opened, plan, abstract_state, loaded, {}, started_at, example)
+    if expect is not None:
+        _refuse_other_identity(out_dir, expect, run.identity())
+    (out_dir / out.FRAMES_DIR).mkdir(parents=True, exist_ok=True)
+    (out_dir / out.DEPTH_DIR).mkdir(parents=True, exist_ok=True)
+    run.summary = start_summary(run)
+    eio.write_json(out_dir / out.SUMMARY_JSON, run.summary)  # a run killed outright still says "completed": false
+    width, height = opened.image_size
+    logger.info("streaming %s frames of %dx%d from %s into %s (preset %s, %s)",
+                "?" if opened.n_frames is None else opened.n_frames, width, height, opened.source.description,
+                out_dir, loaded.config_name, describe_cache(plan, abstract_state))
+    return run
+
+
+def start_summary(run: Run) -> dict:
+    import jax
+
+    o, opened, loaded, cfg = run.plan.options, run.opened, run.loaded, run.loaded.cfg
+    width, height = opened.image_size
+    device = jax.devices()[0]
+    return {
+        "completed": False,
+        "stopped_at": None,
+        "error": None,
+        "status": "running",
+        "frames": 0,
+        "frames_expected": opened.n_frames,
+        "random_weights": loaded.random_weights,
+        "warnings": [RANDOM_WEIGHTS_WARNING] if loaded.random_weights else [],
+        "input": {
+            "path": str(opened.source.description), "kind": opened.source.kind,
+            "source_files": len(opened.source.paths) if opened.source.kind == "images" else 1,
+            "original_size": list(opened.original_size), "mode": o.mode, "size": o.size, "stride": o.stride,
+            "max_frames": o.max_frames, "image_width": width, "image_height": height,
+            **({"example": run.example} if run.example else {}),
+        },
+        "model": {
+            "config_name": loaded.config_name, "checkpoint": loaded.checkpoint,
+            "converted_checkpoint_dir": loaded.converted_dir, "random_weights": loaded.random_weights,
+            "seed": o.seed if loaded.random_weights else None, "dtype": o.dtype, "camera_mode": o.camera_mode,
+            "policy": run.plan.policy, "budget": o.budget, "temp": o.temp, "window": o.window,
+            "headroom": o.headroom,
+            "parameters": int(sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(loaded.params))),
+            "parameter_bytes": tree_bytes(loaded.params), "conversion": loaded.conversion,
+            "config": dataclasses.asdict(cfg),
+        },
+        "cache": {
+            "capacity_frames": run.plan.capacity_frames, "camera_capacity_frames": o.camera_capacity_frames,
+            "tokens_per_frame": cfg.tokens_per_frame(height, width),
+            "capacity_tokens_per_layer": int(run.abstract_state.kv.valid.shape[-1]),
+            "bytes": cache_bytes_by_part(run.abstract_state),
+        },
+        "device": {"platform": device.platform, "name": str(device), "kind": getattr(device, "device_kind", None)},
+        "versions": {"python": platform.python_version(), "jax": jax.__version__, "numpy": np.__version__},
+        "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(run.started_at)),
+    }
+
+
+def _device_params(loaded: LoadedModel, dtype: str, device):
+    import jax
+    import jax.numpy as jnp
+
+    from evict3r_jax import model as model_lib
+
+    params = jax.device_put(loaded.params, device)
+    return model_lib.cast_params(params, jnp.bfloat16) if dtype == "bfloat16" else params
+
+
+def _progress_bar(total, initial: int, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, unit="frame", file=sys.stderr, dynamic_ncols=True, desc="streaming",
+                leave=True)
+
+
+def _frame_name(frame, used: set) -> str:
+    """The frame's own name, or with its index when an earlier frame took it (two folders' frame_0001)."""
+    name = frame.name if frame.name not in used else f"{frame.name}_{frame.index:06d}"
+    used.add(name)
+    return name
+
+
+def stream(run: Run, start: StreamStart | None = None, progress: bool = True,
+           checkpoint_every: int | None = None) -> StreamResult:
+    """Stream the frames from ``start`` (default: frame 0 of a fresh state), writing each as it is produced and,
+    every ``checkpoint_every`` frames, a resume point. Never raises: what stopped it is in the result."""
+    import jax
+    import jax.numpy as jnp
+
+    start = start or StreamStart()
+    o, plan, cfg = run.plan.options, run.plan, run.loaded.cfg
+    writer = out.Writer(done=list(start.done))
+    latencies, read_ms, totals = list(start.latencies), list(start.read_ms), start.totals
+    used_names = {record.name for record in start.done}
+    first = len(start.done)
+    capacity_tokens = run.summary["cache"]["capacity_tokens_per_layer"]
+    compile_s, error = None, None
+    bar = _progress_bar(run.opened.n_frames, first, progress)
+    try:
+        device = jax.devices()[0]
+        params = _device_params(run.loaded, o.dtype, device)
+        state = start.state if start.state is not None else plan.make_state()
+        run.summary["cache"]["bytes"] = cache_bytes_by_part(state)
+        run.summary["cache"]["camera_capacity_frames"] = int(state.camera.valid.shape[-1]) // cfg.camera_iterations
+        step_fn = jitted_step(cfg, o.camera_mode, plan.policy)
+        frames = eio.iter_frames(run.opened.source, mode=o.mode, target=o.size, stride=o.stride,
+                                 max_frames=o.max_frames, start=first)
+        for k in itertools.count(first):
+            read_start = time.perf_counter()
+            frame = next(frames, None)
+            if frame is None:
+                break
+            if plan.policy == "none" and k >= plan.capacity_frames:
+                raise RunError(f"option --capacity-frames {plan.capacity_frames}: frame {k} of "
+                               f"{run.opened.source.description} does not fit the cache (nothing is evicted yet); "
+                               f"pass --max-frames {plan.capacity_frames} or a larger --capacity-frames")
+            pixels = jnp.asarray(frame.image, jnp.float32)
+            read_ms.append((time.perf_counter() - read_start) * 1e3)
+            if k == first and hasattr(step_fn, "lower"):
+                compile_start = time.perf_counter()
+                step_fn = step_fn.lower(params, state, pixels).compile()
+                compile_s = time.perf_counter() - compile_start
+                logger.info("compiled the step in %.1f s", compile_s)
+            step_start = time.perf_counter()
+            outputs, state = step_fn(params, state, pixels)
+            outputs = jax.device_get(outputs)
+            latencies.append((time.perf_counter() - step_start) * 1e3)
+            last_stats = out.stats_to_host(outputs.pop("stats", {}))
+            totals.add(last_stats)
+            writer.submit(out.write_frame, run.out_dir, _frame_name(frame, used_names), frame, outputs)
+            if checkpoint_every and (k + 1) % checkpoint_every == 0:
+                writer.flush()  # a point counts only frames that are on disk
+                resume_lib.save_point(run.out_dir, state, progress_record(run, writer.done, latencies, read_ms,
+                                                                          totals, checkpoint_every))
+            if bar is not None:
+                valid = int(np.max(last_stats["valid_tokens"])) if "valid_tokens" in last_stats else 0
+                bar.set_postfix_str(f"{latencies[-1]:.0f} ms/frame, cache {valid}/{capacity_tokens} tokens "
+                                    f"({100 * valid / capacity_tokens:.0f}%)", refresh=False)
+                bar.update(1)
+    except BaseException as caught:  # noqa: BLE001 - includes KeyboardInterrupt; re-raised by finish()
+        error = caught
+    finally:
+        if bar is not None:
+            bar.close()
+        try:
+            writer.drain(raise_error=False)
+        except BaseException as caught:  # noqa: BLE001 - a second Ctrl-C while draining
+            error = error or caught
+        if writer.failed is not None and error is None:
+            error = writer.failed
+    return StreamResult(writer.done, latencies, read_ms, totals, compile_s, error)
+
+
+def progress_record(run: Run, done: list, latencies, read_ms, totals: out.StatsTotals,
+                    checkpoint_every: int) -> dict:
+    """A resume point's record: the run's options and identity, and what the stream has done."""
+    n = len(done)
+    return {
+        "frames_done": n, "checkpoint_every": checkpoint_every,
+        "next_source_index": done[-1].source_index + run.plan.options.stride if done else 0,
+        "options": run.plan.options.as_dict(), "example": run.example, **run.identity(),
+        "done": [record.as_dict() for record in done], "latencies": latencies[:n], "read_ms": read_ms[:n],
+        "totals": totals.as_dict(),
+    }
+
+
+def finish(run: Run, result: StreamResult) -> dict:
+    """Write the files made from all frames written and the final summary; re-raise what stopped the stream
+    (with the summary attached as ``error.summary``)."""
+    import jax
+
+    summary, done, error = run.summary, result.done, result.error
+    completed = error is None
+    summary.update(completed=completed, stopped_at=None if completed else len(done), frames=len(done),
+                   status="completed" if completed else "stopped")
+    if error is not None:
+        summary["error"] = _error_text(error)
+        logger.error("the stream stopped at frame %d: %s; keeping the %d frames before it", len(done),
+                     summary["error"], len(done))
+        point = resume_lib.latest_point(run.out_dir)
+        if point is not None:
+            frames = resume_lib.read_record(point)["frames_done"]
+            summary["resume"] = {"point": str(point), "frames": frames,
+                                 "command": f"evict3r-jax run --resume {run.out_dir}"}
+            logger.error("continue from frame %d with: evict3r-jax run --resume %s", frames, run.out_dir)
+    elif resume_lib.latest_point(run.out_dir) is not None:
+        resume_lib.remove_points(run.out_dir)
+    conf_percentile, conf_threshold = point_filter(run.plan.options)
+    o = run.plan.options
+    out.write_finals(run.out_dir, done, summary, run.opened.image_size, conf_percentile, conf_threshold,
+                     o.max_points, o.glb)
+    out.finish_summary(summary, done, result.latencies, result.read_ms, result.totals, result.compile_s,
+                       jax.devices()[0], run.started_at, run.out_dir)
+    eio.write_json(run.out_dir / out.SUMMARY_JSON, summary)
+    if error is not None:
+        error.summary = summary
+        raise error
+    return summary
+
+
+def _error_text(error: BaseException) -> str:
+    if isinstance(error, KeyboardInterrupt):
+        return "interrupted (KeyboardInterrupt)"
+    text = str(error)
+    return f"{type(error).__name__}: {text}" if not isinstance(error, eio.InputError) else text
+
+
+def run_stream_to_dir(input: str | os.PathLike, out_dir: str | os.PathLike, *, model: LoadedModel | None = None,
+                      progress: bool = True, checkpoint_every: int | None = None, example: dict | None = None,
+                      **options) -> dict:
+    """Stream ``input`` (a folder of images, a glob, an image or a video) into ``out_dir``; returns the summary.
+
+    options: the fields of ``RunOptions`` (checkpoint, preset, size, policy, budget, ...).
+    model: an already loaded ``LoadedModel`` (e.g. from ``load_model``) instead of options' checkpoint/preset.
+    checkpoint_every: save a resume point every this many frames (``resume_stream`` continues from it).
+    example: for ``run_example``: what to record about the generated input.
+    See the package docstring for what is written and what happens when the stream stops early.
+    """
+    if checkpoint_every is not None and (int(checkpoint_every) != checkpoint_every or checkpoint_every < 1):
+        raise RunError(f"option --checkpoint-every {checkpoint_every}: must be an integer >= 1")
+    run = set_up(input, out_dir, RunOptions(**options), model, example)
+    return finish(run, stream(run, progress=progress, checkpoint_every=checkpoint_every))
+
+
+def resume_stream(out_dir: str | os.PathLike, *, input: str | os.PathLike | None = None,
+                  model: LoadedModel | None = None, progress: bool = True, checkpoint_every: int | None = None,
+                  **given) -> dict:
+    """Continue the run in ``out_dir`` from its last resume point; the result equals an uninterrupted run's.
+
+    given: options the caller states (the CLI passes those on its command line); one that decides the results
+    (model, policy, budget, input, ...) with another value than the saved run's is refused, listing every
+    difference; output-only ones (the point-cloud filter, --glb) may change.
+    """
+    out_dir = Path(out_dir).expanduser()
+    point = resume_lib.latest_point(out_dir)
+    if point is None:
+        raise RunError(f"option --resume {out_dir}: no resume point in {resume_lib.resume_dir(out_dir)} (a run "
+                       "saves them with --checkpoint-every K)")
+    record = resume_lib.read_record(point)
+    saved = RunOptions(**record["options"])
+    differences = resume_lib.option_differences(saved, given)
+    if input is not None and str(Path(input).expanduser().resolve()) != record["input"]["path"]:
+        differences.append(f"input: saved {record['input']['path']!r}, given {str(input)!r}")
+    if differences:
+        raise RunError(_refusal(out_dir, differences))
+    options = dataclasses.replace(saved, **{k: v for k, v in given.items() if k in OUTPUT_ONLY_OPTIONS})
+    run = set_up(record["input"]["path"], out_dir, options, model, record["example"],
+                 expect={"input": record["input"], "model": record["model"]})
+    start = StreamStart(resume_lib.load_state(point, run.abstract_state),
+                        [out.FrameRecord.read_back(out_dir, saved_frame) for saved_frame in record["done"]],
+                        record["latencies"], record["read_ms"], out.StatsTotals.from_dict(record["totals"]))
+    out.remove_partial_writes(out_dir)
+    run.summary["resumed"] = {"from_frame": record["frames_done"], "point": str(point)}
+    logger.info("resuming at frame %d from %s", record["frames_done"], point)
+    every = checkpoint_every if checkpoint_every is not None else record["checkpoint_every"]
+    return finish(run, stream(run, start, progress, every))
+
+
+def _refusal(out_dir: Path, differences: list[str]) -> str:
+    return (f"option --resume {out_dir}: the saved run differs from this one; leave these out or give the saved "
+            "values:\n  " + "\n  ".join(differences))
+
+
+def _refuse_other_identity(out_dir: Path, expect: dict, now: dict) -> None:
+    differences = (resume_lib.identity_differences(expect["input"], now["input"], "input")
+                   + resume_lib.identity_differences(expect["model"], now["model"], "model"))
+    if differences:
+        raise RunError(_refusal(out_dir, differences))
+
+
+# ----------------------------------------------------------------------------------------------------
+# The built-in example
+# ----------------------------------------------------------------------------------------------------
+
+
+def example_size(size: int = eio.DEFAULT_TARGET_SIZE) -> tuple[int, int]:
+    """(width, height) of the example at a model input width: 4:3 like 518x392, so crop mode keeps it as is."""
+    return size, max(14, eio.round_to_patch_multiple(size * 392 / 518))
+
+
+def prepare_example(out_dir: str | os.PathLike, n_frames: int = 16, size: int = eio.DEFAULT_TARGET_SIZE) -> dict:
+    """Write the built-in synthetic sequence (frames and ground truth) into ``out_dir/input``."""
+    from evict3r_jax import example
+
+    if int(n_frames) != n_frames or n_frames < 1:
+        raise RunError(f"option --example-frames {n_frames}: must be an integer >= 1")
+    if int(size) != size or size < 14 or size % 14:
+        raise RunError(f"option --size {size}: must be a positive multiple of 14 (the patch size)")
+    folder = Path(out_dir).expanduser() / out.EXAMPLE_INPUT_DIR
+    files = example.write_example(folder, n_frames, example_size(size))
+    return {
+        "generator": "evict3r_jax.example", "n_frames": n_frames, "size": list(example_size(size)),
+        "folder": str(folder),
+        "ground_truth": {"npz": str(files.ground_truth_npz), "json": str(files.ground_truth_json),
+                         "trajectory_tum": str(files.trajectory_tum)},
+    }
+
+
+def run_example(out_dir: str | os.PathLike, n_frames: int = 16, size: int = eio.DEFAULT_TARGET_SIZE,
+                **kwargs) -> dict:
+    """Write the example into ``out_dir/input`` and stream it into ``out_dir`` (kwargs as run_stream_to_dir)."""
+    out_dir = Path(out_dir).expanduser()
+    if out_dir.exists() and not out_dir.is_dir():
+        raise RunError(f"option --out: {out_dir} exists and is not a directory")
+    info = prepare_example(out_dir, n_frames, size)
+    return run_stream_to_dir(info["folder"], out_dir, size=size, example=info, **kwargs)
