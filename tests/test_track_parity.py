@@ -171,3 +171,36 @@ def test_upstream_streaming_mode_matches_inference(name):
     np.testing.assert_array_equal(g["stream/track"], np.broadcast_to(q, (len(frames), *q.shape)))
     for key in OUTPUTS:
         assert goldens.rel_err(np.stack(got[key]), g[f"stream/{key}"]) <= TOL, key
+
+
+# ----------------------------------------------------------------------------------------------- live upstream
+@pytest.mark.upstream
+@pytest.mark.parametrize("name,changes", [("track_conv", dict(track_seed=5100, image_seed=5101, query_seed=5102,
+                                                              frames=4, height=126, width=140)),
+                                          ("track_dino", dict(track_seed=6100, image_seed=6101, query_seed=6102,
+                                                              batch=1, frames=3, height=70, width=98))])
+def test_live_upstream_track_head(tmp_path, name, changes):
+    """Fresh weights, images and sizes through the live upstream code (STREAMVGGT_SRC): clip and streaming."""
+    src = os.environ.get("STREAMVGGT_SRC")
+    if not src:
+        pytest.skip("STREAMVGGT_SRC not set")
+    import sys
+    sys.path.insert(0, TRACK_DIR)
+    import make_track_goldens as mtg
+
+    import upstream_helpers
+    U = mtg.import_track(src)
+    _, torch = upstream_helpers.upstream(src)
+    spec = {**mtg.CONFIGS[name], **changes}
+    with torch.no_grad():
+        mtg.run(torch, U, name, spec, str(tmp_path))
+    meta = json.load(open(tmp_path / f"{name}.json"))
+    g = dict(np.load(tmp_path / f"{name}.npz"))
+    base_cfg, sd, _, _ = goldens.load(meta["base_model"]["config"])
+    sd = {**sd, **{k[3:]: v for k, v in g.items() if k.startswith("sd/")}}
+    cfg = base_cfg.replace(with_track_head=True, track=track_config(meta["track_head"]))
+    params, _ = convert_state_dict(sd, cfg)
+    with jax.default_matmul_precision("highest"):
+        out = model.forward(params, images(g), g["query_points"], cfg=cfg)
+    errs = {k: goldens.rel_err(out[k], g[f"clip/{k}"]) for k in OUTPUTS}
+    assert all(e <= TOL for e in errs.values()), (errs, meta["upstream_f32_vs_f64_rel_err"])

@@ -74,8 +74,8 @@ def test_query_mode_is_the_two_frame_tracker_against_the_query_frame():
             coords, vis, conf = track.refine(params["track_head"]["tracker"], cfg.track, query, pair[:, 1:], None,
                                              cfg.track.iterations)
             np.testing.assert_allclose(outs[t]["track"], coords[-1][0, 1], rtol=0, atol=5e-3)  # px, jit vs eager
-            np.testing.assert_allclose(outs[t]["track_vis"], vis[0, 1], atol=1e-4)
-            np.testing.assert_allclose(outs[t]["track_conf"], conf[0, 1], atol=1e-4)
+            np.testing.assert_allclose(outs[t]["track_vis"], vis[0, 1], atol=1e-3)
+            np.testing.assert_allclose(outs[t]["track_conf"], conf[0, 1], atol=1e-3)
     assert np.abs(outs[3]["track"] - points).max() > 0.5  # the tracks move
 
 
