@@ -1,0 +1,1 @@
+"""Training StreamVGGT on generated scenes: losses, the optax train step, checkpoints, the loop and its CLI."""

@@ -1,0 +1,73 @@
+"""``evict3r-jax train``: train (or fine-tune) a preset on generated scenes; rerun the same command to resume.
+
+    evict3r-jax train --preset small --steps 6000 --out runs/small
+    evict3r-jax train --preset streamvggt_1b --init ckpt/streamvggt_1b --freeze encoder --size 518,392 ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from typing import Sequence
+
+from evict3r_jax.train import trainer
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--size takes WIDTH,HEIGHT (got {text!r})") from None
+    return width, height
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = trainer.TrainOptions()
+    p = argparse.ArgumentParser(prog="evict3r-jax train", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default=d.preset, help="model preset (default %(default)s)")
+    p.add_argument("--init", default=None, help="start from this .npz or converted checkpoint directory")
+    p.add_argument("--out", default=d.out, help="run directory: checkpoints/, metrics.jsonl (default %(default)s)")
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--batch", type=int, default=d.batch, help="sequences per step")
+    p.add_argument("--frames", type=int, default=d.frames, help="frames per sequence")
+    p.add_argument("--size", type=_size, default=d.size, help="WIDTH,HEIGHT, multiples of 14 (default 112,84)")
+    p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate")
+    p.add_argument("--min-lr-ratio", type=float, default=d.min_lr_ratio)
+    p.add_argument("--warmup", type=int, default=d.warmup, help="linear warmup steps")
+    p.add_argument("--weight-decay", type=float, default=d.weight_decay)
+    p.add_argument("--clip-norm", type=float, default=d.clip_norm, help="global gradient-norm clip")
+    p.add_argument("--freeze", default="", help=f"comma-separated groups {sorted(trainer.FREEZE_GROUPS)} "
+                                                "or params-tree prefixes that get no update")
+    p.add_argument("--seed", type=int, default=d.seed, help="init and data seed")
+    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
+    p.add_argument("--log-every", type=int, default=d.log_every)
+    p.add_argument("--stop-at", type=int, default=None,
+                   help="end this invocation after that step, with a checkpoint (rerun to go on)")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s: %(message)s")
+    opts = trainer.TrainOptions(
+        preset=args.preset, init=args.init, steps=args.steps, batch=args.batch, frames=args.frames,
+        size=args.size, lr=args.lr, min_lr_ratio=args.min_lr_ratio, warmup=args.warmup,
+        weight_decay=args.weight_decay, clip_norm=args.clip_norm,
+        freeze=tuple(f for f in args.freeze.split(",") if f), seed=args.seed, out=args.out,
+        checkpoint_every=args.checkpoint_every, log_every=args.log_every, progress=not args.no_progress,
+        stop_at=args.stop_at)
+    try:
+        result = trainer.train(opts)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"done: step {result['step']} of {opts.steps}, last loss {result['metrics'].get('loss', float('nan')):.4f}, "
+          f"checkpoints in {opts.out}/checkpoints")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

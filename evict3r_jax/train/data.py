@@ -1,0 +1,40 @@
+"""Training and held-out batches from the scene generator (numpy, deterministic in the step).
+
+Seeds below :data:`TRAIN_SEED_BASE` are held out: training never draws them, so ``held_out_sequence(k)`` for
+small k is a scene no training step has seen.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from evict3r_jax import geometry, scenes
+
+TRAIN_SEED_BASE = 1_000_000
+SEEDS_PER_RUN = 10_000_000
+
+
+def training_seed(run_seed: int, step: int, index: int, batch: int) -> int:
+    return TRAIN_SEED_BASE + run_seed * SEEDS_PER_RUN + step * batch + index
+
+
+def sequence_arrays(seq) -> dict[str, np.ndarray]:
+    """The arrays a train step takes, for one sequence: images, depth, world_points, valid, pose_enc [s, 9]."""
+    h, w = seq.depths.shape[1:]
+    pose_enc = geometry.extri_intri_to_pose_encoding(seq.extrinsics.astype(np.float64),
+                                                     seq.intrinsics.astype(np.float64), (h, w))
+    return dict(images=seq.images, depth=seq.depths, world_points=seq.world_points, valid=seq.valid,
+                pose_enc=pose_enc.astype(np.float32))
+
+
+def training_batch(run_seed: int, step: int, batch: int, frames: int, size: tuple[int, int]) -> dict[str, np.ndarray]:
+    """Batch of ``batch`` random sequences of ``frames`` frames at ``size`` = (width, height) for one step."""
+    items = [sequence_arrays(scenes.random_sequence(training_seed(run_seed, step, i, batch), frames, size))
+             for i in range(batch)]
+    return {key: np.stack([item[key] for item in items]) for key in items[0]}
+
+
+def held_out_sequence(index: int, frames: int, size: tuple[int, int], span: float | None = None):
+    if not 0 <= index < TRAIN_SEED_BASE:
+        raise ValueError(f"held-out indices are 0..{TRAIN_SEED_BASE - 1}")
+    return scenes.random_sequence(index, frames, size, span=span)
