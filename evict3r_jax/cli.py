@@ -30,6 +30,8 @@ EXTERNAL_COMMANDS = {
     "benchmark-cache": ("evict3r_jax.benchmarks.cache", "cache memory and latency against frames, per policy "
                         "and budget, and against the official Evict3R code (see its --help)"),
     "eval": ("evict3r_jax.eval.runner", "evaluate on the paper's benchmarks (see its --help)"),
+    "train": ("evict3r_jax.train.cli", "train or fine-tune a preset on generated scenes; rerun to resume (see its "
+              "--help)"),
 }
 # Loggers the CLI shows (the libraries' own warnings, e.g. jax's, go through the root logger as usual).
 OWN_LOGGERS = ("evict3r_jax", "weights_convert")
