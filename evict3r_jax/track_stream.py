@@ -143,3 +143,48 @@ def make_step(cfg: ModelConfig, image_hw: tuple[int, int], *, mode: str = "query
         raise ValueError(f"init must be 'last' or 'query', got {init!r}")
     fn = functools.partial(step, cfg=cfg, image_hw=tuple(image_hw), mode=mode, init=init, collect=collect)
     return jax.jit(fn, donate_argnums=(1,))
+
+
+def time_heads_per_frame(params: dict, cfg: ModelConfig, image_hw: tuple[int, int], num_points: int = 64,
+                         repeats: int = 5, seed: int = 0) -> dict:
+    """Median seconds per frame of each head on one frame's collected layers (random tokens): depth+points
+    (both DPT heads), camera (one frame, no cache), track feature extractor, tracker ("query" mode step minus
+    its feature extractor), and the whole track step. For the model benchmark's table."""
+    import time
+
+    from evict3r_jax import model as model_lib
+    from evict3r_jax.heads import camera
+
+    collect = cfg.collected_layers
+    h, w = image_hw
+    p_tokens = cfg.tokens_per_frame(h, w)
+    layers = jax.random.normal(jax.random.key(seed), (len(collect), p_tokens, 2 * cfg.embed_dim), jnp.float32)
+    pts, add, drop = queries(num_points, grid_points(image_hw, int(np.sqrt(num_points))))
+    state = init_state(cfg, image_hw, num_points)
+    track_step = make_step(cfg, image_hw, collect=collect)
+    _, state = track_step(params, state, layers, pts, add, drop)  # slots filled; later steps only track
+
+    dense = jax.jit(lambda p, x: model_lib.dense_heads(p, cfg, x[:, None], collect, image_hw))
+    cam = jax.jit(lambda p, x: camera.camera_head(p["camera_head"], cfg, x[collect.index(cfg.depth - 1)][None],
+                                                  camera.clip_trunk_attention(1), None)[0])
+    feats = jax.jit(lambda p, x: frame_features(p, cfg, x, collect, image_hw))
+    no_add = jnp.zeros_like(add)
+
+    def timed(fn):
+        jax.block_until_ready(fn())
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            times.append(time.perf_counter() - t0)
+        return float(np.median(times))
+
+    out = {
+        "dense_heads": timed(lambda: dense(params, layers)),
+        "camera_head": timed(lambda: cam(params, layers)),
+        "track_features": timed(lambda: feats(params, layers)),
+        "track_step": timed(lambda: track_step(params, jax.tree_util.tree_map(jnp.copy, state), layers, pts,
+                                               no_add, drop)[0]),
+    }
+    out["tracker"] = max(out["track_step"] - out["track_features"], 0.0)
+    return out
