@@ -61,6 +61,8 @@ def tiny_argv(line: str) -> list[str]:
     argv = [SCALED_VALUES.get(word, word) for word in shlex.split(line)[1:]]
     if any(word in PLACEHOLDERS for word in argv):
         return [word for word in argv if not word.startswith("-") and word not in PLACEHOLDERS][:2] + ["--help"]
+    if "--checkpoint-every" in argv:
+        argv += ["--checkpoint-every", "2"]   # a point before the interruption at frame 3
     if argv[0] == "run":
         argv += TINY + (["--preset", "tiny"] if "--checkpoint" in argv or "--example" in argv else [])
         if "--checkpoint" in argv and Path(argv[argv.index("--checkpoint") + 1]).is_dir():
