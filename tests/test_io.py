@@ -524,3 +524,83 @@ def test_glb_with_points_and_frusta(tmp_path):
     assert segments.shape == (8, 2, 3)
     np.testing.assert_allclose(segments[0, 0], [0.5, 0, 0])  # the centre of camera 1 (t = -0.5)
     np.testing.assert_allclose(segments[:4, 1, 2], 1.0)  # corners at depth 1
+
+
+# ----------------------------------------------------------------------------------------------------
+# Inputs users have: 16-bit and grayscale PNGs, EXIF-rotated JPEGs, alpha, a video that changes size
+# ----------------------------------------------------------------------------------------------------
+
+
+def test_16_bit_grayscale_png_is_scaled_not_clipped(tmp_path):
+    ramp = np.linspace(0, 65535, 56 * 42).reshape(42, 56).astype(np.uint16)
+    Image.fromarray(ramp).save(tmp_path / "depthcam.png")
+    image = eio.load_image(tmp_path / "depthcam.png")
+    assert image.mode.startswith("I")
+    out = eio.preprocess_image(image, target=56)   # 56x42 stays 56x42: no resampling
+    expected = np.rint(ramp / 65535 * 255) / 255
+    np.testing.assert_allclose(out[..., 0], expected, atol=1e-6)
+    assert np.array_equal(out[..., 0], out[..., 2])
+    assert 0.2 < out.mean() < 0.8                 # convert("RGB") alone would clip nearly all of it to white
+
+
+def test_8_bit_grayscale_png_is_replicated_into_rgb(tmp_path):
+    gray = np.random.default_rng(0).integers(0, 256, (42, 56), dtype=np.uint8)
+    Image.fromarray(gray, mode="L").save(tmp_path / "gray.png")
+    out = eio.preprocess_image(eio.load_image(tmp_path / "gray.png"), target=56)
+    for channel in range(3):
+        np.testing.assert_array_equal(out[..., channel], gray.astype(np.float32) / np.float32(255))
+
+
+def test_exif_rotated_jpeg_is_shown_upright(tmp_path):
+    stored = np.zeros((42, 56, 3), np.uint8)
+    stored[:, :28] = 255                          # left half white as stored
+    exif = Image.Exif()
+    exif[0x0112] = 6                              # "rotate 90 CW to display": a phone held upright
+    Image.fromarray(stored).save(tmp_path / "phone.jpg", exif=exif, quality=100)
+    assert eio.read_image_size(tmp_path / "phone.jpg") == (42, 56)   # as displayed, checked without decoding
+    image = eio.load_image(tmp_path / "phone.jpg")
+    assert image.size == (42, 56)
+    pixels = np.asarray(image.convert("L"), np.float32)
+    assert pixels[:20].mean() > 200 and pixels[-20:].mean() < 50   # the stored left half is now on top
+    frames = list(eio.iter_frames(tmp_path / "phone.jpg", target=42))
+    assert frames[0].original_size == (42, 56) and frames[0].image.shape == (42, 42, 3)   # portrait: crop to 42
+
+
+@pytest.mark.parametrize("mode", ["RGBA", "LA", "P"])
+def test_transparent_pixels_become_white_whatever_carries_the_alpha(tmp_path, mode):
+    path = tmp_path / f"{mode}.png"
+    if mode == "P":
+        palette = Image.new("P", (56, 42), 0)
+        palette.putpalette([255, 0, 0] + [0, 0, 0] * 255)
+        palette.save(path, transparency=0)      # a fully transparent red
+    else:
+        Image.new(mode, (56, 42), (255, 0, 0, 0) if mode == "RGBA" else (10, 0)).save(path)
+    out = eio.preprocess_image(eio.load_image(path), target=56)
+    assert np.all(out == 1.0), mode
+
+
+def write_ts(path: Path, size, n_frames: int) -> bytes:
+    av = pytest.importorskip("av")
+    width, height = size
+    with av.open(str(path), "w", format="mpegts") as container:
+        stream = container.add_stream("mpeg2video", rate=10)
+        stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
+        for index in range(n_frames):
+            pixels = np.full((height, width, 3), 30 * index, np.uint8)
+            for packet in stream.encode(av.VideoFrame.from_ndarray(pixels, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return path.read_bytes()
+
+
+def test_a_video_whose_frames_change_size_is_refused_at_the_change(tmp_path):
+    # MPEG-TS concatenates: the decoder meets a new resolution mid-stream, as in a screen recording or a
+    # stream that switched quality.
+    video = tmp_path / "switch.ts"
+    video.write_bytes(write_ts(tmp_path / "a.ts", (64, 48), 3) + write_ts(tmp_path / "b.ts", (96, 48), 3))
+    frames = eio.iter_frames(video, target=56)
+    first = next(frames)
+    assert first.original_size == (64, 48)
+    with pytest.raises(eio.InputError, match=r"video .*switch\.ts is 96x48 but the first frame .* is 64x48"):
+        list(frames)

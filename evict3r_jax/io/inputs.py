@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
 
-from PIL import Image
+from PIL import Image, ImageOps
 
 logger = logging.getLogger(__name__)
 
@@ -138,19 +138,33 @@ def load_image(path: Path) -> Image.Image:
     try:
         image = Image.open(path)
         image.load()
+        # A camera's EXIF orientation says how to show the pixels; a user expects the frame the way a viewer
+        # shows it (upstream feeds the stored pixels, sideways for a phone held upright).
+        return ImageOps.exif_transpose(image) if _exif_orientation(image) not in (None, 1) else image
     except FileNotFoundError as error:
         raise InputError(f"image {path} does not exist") from error
     except (OSError, ValueError, Image.DecompressionBombError, SyntaxError) as error:
         # UnidentifiedImageError is an OSError; truncated data raises OSError or SyntaxError.
         raise InputError(f"image {path} is corrupt or unreadable: {error}") from error
-    return image
+
+
+EXIF_ORIENTATION = 0x0112
+EXIF_TRANSPOSED = (5, 6, 7, 8)   # orientations that swap width and height
+
+
+def _exif_orientation(image: Image.Image) -> int | None:
+    try:
+        return image.getexif().get(EXIF_ORIENTATION)
+    except Exception:  # noqa: BLE001 - a damaged EXIF block: show the stored pixels
+        return None
 
 
 def read_image_size(path: Path) -> tuple[int, int]:
-    """(width, height) from the header only."""
+    """(width, height) from the header only, as shown: after the EXIF orientation."""
     try:
         with Image.open(path) as image:
-            return image.size
+            width, height = image.size
+            return (height, width) if _exif_orientation(image) in EXIF_TRANSPOSED else (width, height)
     except FileNotFoundError as error:
         raise InputError(f"image {path} does not exist") from error
     except (OSError, ValueError, SyntaxError) as error:

@@ -44,11 +44,26 @@ def _check_mode_and_target(mode: str, target: int) -> None:
         raise InputError(f"option target size must be a positive multiple of {PATCH_SIZE} (got {target!r})")
 
 
+SIXTEEN_BIT_MODES = ("I;16", "I;16L", "I;16B", "I;16N", "I")   # how PIL opens 16-bit grayscale PNGs and TIFFs
+ALPHA_MODES = ("RGBA", "LA", "PA", "La", "RGBa")
+
+
+def _to_8_bit(image: Image.Image) -> Image.Image:
+    """16-bit grayscale scaled to 8 bits (v * 255 / 65535, rounded). Upstream's convert("RGB") clips such
+    values at 255 instead, which turns a 16-bit frame almost white; scaling keeps the picture."""
+    pixels = np.asarray(image, dtype=np.float64)
+    return Image.fromarray(np.clip(np.rint(pixels * (255.0 / 65535.0)), 0, 255).astype(np.uint8), mode="L")
+
+
 def to_rgb(image: Image.Image) -> Image.Image:
-    """RGB image; RGBA is alpha-composited on white first (as upstream: only mode "RGBA" is composited)."""
-    if image.mode == "RGBA":
+    """RGB image. Transparent pixels are composited on white first, as upstream does for mode "RGBA"; here also
+    for the other ways an image carries alpha (grayscale + alpha, a palette with a transparent colour), which
+    upstream's convert("RGB") would show as their hidden colour. 16-bit grayscale is scaled to 8 bits."""
+    if image.mode in SIXTEEN_BIT_MODES:
+        image = _to_8_bit(image)
+    if image.mode in ALPHA_MODES or (image.mode == "P" and "transparency" in image.info):
         background = Image.new("RGBA", image.size, (255, 255, 255, 255))
-        image = Image.alpha_composite(background, image)
+        image = Image.alpha_composite(background, image.convert("RGBA"))
     return image.convert("RGB")
 
 
