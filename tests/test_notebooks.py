@@ -29,8 +29,13 @@ def this_python_kernel(tmp_path, monkeypatch):
     monkeypatch.setenv("JUPYTER_PATH", os.pathsep.join(filter(None, [str(tmp_path / "jupyter"),
                                                                     os.environ.get("JUPYTER_PATH")])))
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
-    monkeypatch.setenv("MPLBACKEND", "Agg")
+    # The inline backend renders headless and turns each figure into an image/png output (Agg would show none).
+    monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     return "python3"
+
+
+def plots(source: str) -> bool:
+    return any(call in source for call in ("plt.show()", "plt.subplots(", "plt.figure("))
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
@@ -42,3 +47,18 @@ def test_notebook_runs(path, this_python_kernel):
     client = nbclient.NotebookClient(notebook, timeout=CELL_TIMEOUT_S, kernel_name=this_python_kernel,
                                      resources={"metadata": {"path": str(path.parent)}})
     client.execute()  # raises CellExecutionError naming the failing cell and its traceback
+    for index, cell in enumerate(notebook.cells):
+        if cell.cell_type == "code" and plots(cell.source):
+            kinds = [kind for output in cell.outputs for kind in output.get("data", {})]
+            assert "image/png" in kinds, f"{path.name} cell {index} plots but shows no figure: {kinds}"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+def test_notebook_is_committed_with_its_figures(path):
+    """Opened on GitHub or in Jupyter, a notebook shows its figures without being run (make_pictures.py)."""
+    nbformat = pytest.importorskip("nbformat")
+    notebook = nbformat.read(path, as_version=4)
+    for index, cell in enumerate(notebook.cells):
+        if cell.cell_type == "code" and plots(cell.source):
+            assert any("image/png" in output.get("data", {}) for output in cell.outputs), \
+                f"{path.name} cell {index}: run python notebooks/make_pictures.py and commit the notebook"
