@@ -61,6 +61,7 @@ def run(mode, init, schedule, state=None):
     return outs, state
 
 
+@pytest.mark.slow
 def test_query_mode_is_the_two_frame_tracker_against_the_query_frame():
     """Each frame t is upstream's tracker on [query frame, frame t] (init at the query)."""
     cfg, params, _, layers, points = setup()
