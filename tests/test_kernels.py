@@ -160,3 +160,40 @@ def test_gpu_stream_benchmark_smoke(tmp_path, capsys):
 def test_gpu_stream_rejects_bad_options(capsys):
     assert gpu_stream.main(["--preset", "tiny", "--frames", "2", "--size", "50x42"]) == 2   # not a multiple of 14
     assert "multiples of 14" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_drop_in_for_the_streaming_step(monkeypatch):
+    """The kernel swapped in for ``layers.blocked_attention`` in the real step (tiny, evict3r under a budget):
+    same outputs and the same retained tokens per layer on every frame as the reference."""
+    from evict3r_jax import cache, config, model, stream
+    from evict3r_jax.benchmarks.streaming import random_frames
+    from evict3r_jax.budgets import Budget
+
+    cfg = config.tiny()
+    hw = (42, 56)
+    params = model.init_params(cfg, seed=0)
+    frames = jnp.asarray(random_frames(5, *hw, seed=3))
+
+    def run():
+        state = stream.init_state(cfg, hw, policy="evict3r", budget=Budget.tokens(40))
+        step = stream.make_step(cfg, policy="evict3r")
+        outs = []
+        for f in frames:
+            out, state = step(params, state, f)
+            outs.append(jax.tree_util.tree_map(np.asarray, (out, state.kv.valid)))
+        return outs
+
+    reference = run()
+    assert cache.layers is layers
+    monkeypatch.setattr(layers, "blocked_attention", lambda q, k, v, a, b, w: flash_attention(
+        q, k, v, a, b, w, interpret=True))
+    kernel = run()
+    evicted, worst = 0, {}
+    for (ro, rvalid), (ko, kvalid) in zip(reference, kernel):
+        np.testing.assert_array_equal(kvalid, rvalid)                    # the same tokens survive
+        evicted += int(ro["stats"]["evicted"].sum())
+        for name in ("depth", "world_points", "pose_enc"):
+            worst[name] = max(worst.get(name, 0.0), _close(ko[name], ro[name], 1e-4))
+    assert evicted > 0
+    print(f"kernel vs reference over the stream, max relative error: {worst}; {evicted} evictions")
