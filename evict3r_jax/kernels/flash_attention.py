@@ -102,10 +102,9 @@ def _kernel(q_ref, k_ref, v_ref, allowed_ref, o_ref, *tot_refs, scale: float, ti
         return pl.multiple_of(j * bk, bk)
 
     def tile_allowed(start):
-        return allowed_ref[:, pl.ds(start, bk)] > 0                  # [1, bk]
-
-    def tile_any(start):
-        return jnp.max(allowed_ref[:, pl.ds(start, bk)]) > 0
+        """The tile's mask [1, bk] and whether any key of it is allowed (one load of the mask)."""
+        a = allowed_ref[:, pl.ds(start, bk)]
+        return a > 0, jnp.max(a) > 0
 
     def logits(start, ab):
         kb = k_ref[pl.ds(start, bk), :]                              # [bk, dp]
@@ -115,10 +114,10 @@ def _kernel(q_ref, k_ref, v_ref, allowed_ref, o_ref, *tot_refs, scale: float, ti
     # Sweep 1: online softmax over the key tiles.
     def online(j, carry):
         start = tile_start(j)
+        ab, any_allowed = tile_allowed(start)
 
         def update(carry):
             mx, den, acc = carry
-            ab = tile_allowed(start)
             s = logits(start, ab)
             mx_new = jnp.maximum(mx, jnp.max(s, axis=1, keepdims=True))
             p = jnp.where(ab, jnp.exp(s - mx_new), 0.0)
@@ -129,7 +128,7 @@ def _kernel(q_ref, k_ref, v_ref, allowed_ref, o_ref, *tot_refs, scale: float, ti
                                  preferred_element_type=jnp.float32)
             return mx_new, den, acc * corr + pv
 
-        return lax.cond(tile_any(start), update, lambda c: c, carry)
+        return lax.cond(any_allowed, update, lambda c: c, carry)
 
     init = (jnp.full((bq, 1), MASK_VALUE, jnp.float32), jnp.zeros((bq, 1), jnp.float32),
             jnp.zeros((bq, tiles.d_pad), jnp.float32))
@@ -148,15 +147,15 @@ def _kernel(q_ref, k_ref, v_ref, allowed_ref, o_ref, *tot_refs, scale: float, ti
     # Sweep 2: per key, the sum over this tile's queries of the softmax probability exp(s - lse).
     def totals(j, carry):
         start = tile_start(j)
+        ab, any_allowed = tile_allowed(start)
 
         def column_sums():
-            ab = tile_allowed(start)
             p = jnp.where(ab, jnp.exp(logits(start, ab) - lse), 0.0)
             if padded_rows:
                 p = jnp.where(real_row, p, 0.0)
             return jnp.sum(p, axis=0, keepdims=True)                 # [1, bk]
 
-        tot_ref[:, pl.ds(start, bk)] = lax.cond(tile_any(start), column_sums,
+        tot_ref[:, pl.ds(start, bk)] = lax.cond(any_allowed, column_sums,
                                                 lambda: jnp.zeros((1, bk), jnp.float32))
         return carry
 
