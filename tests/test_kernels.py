@@ -157,6 +157,24 @@ def test_gpu_stream_benchmark_smoke(tmp_path, capsys):
     assert sum(r["valid_tokens_end"]) <= 64 * 4 and max(r["valid_tokens_end"]) <= r["capacity_tokens_per_layer"]
 
 
+@pytest.mark.slow
+def test_gpu_stream_benchmark_kernel_mode(tmp_path, capsys):
+    """--attention kernel really runs the Pallas kernel in the step (interpret mode here) and keeps the tokens
+    the reference path keeps."""
+    runs = {}
+    for mode in ("default", "kernel"):
+        path = tmp_path / f"{mode}.json"
+        assert gpu_stream.main(["--preset", "tiny", "--frames", "4", "--size", "56x42", "--budget", "64tok",
+                                "--dtype", "float32", "--attention", mode, "--json", str(path)]) == 0
+        runs[mode] = json.loads(path.read_text())
+    printed = capsys.readouterr().out
+    assert "attention: kernel (Pallas kernel traced in 1 global-attention call(s)" in printed
+    assert runs["default"]["kernel_calls"] is None
+    assert runs["kernel"]["kernel_calls"] == [[[2, 17, 16], [2, 113, 16], "float32", True]]
+    assert runs["kernel"]["valid_tokens_end"] == runs["default"]["valid_tokens_end"]
+    assert layers.blocked_attention.__name__ == "blocked_attention"   # the patch is undone
+
+
 def test_gpu_stream_rejects_bad_options(capsys):
     assert gpu_stream.main(["--preset", "tiny", "--frames", "2", "--size", "50x42"]) == 2   # not a multiple of 14
     assert "multiples of 14" in capsys.readouterr().err

@@ -17,13 +17,16 @@ near 1), the KV cache's bytes and valid tokens per layer at the end, and peak me
 ``peak_bytes_in_use`` (``jax.devices()[0].memory_stats()``) where the backend reports it, else the process's
 peak RSS (both are printed where both exist).
 
-The attention inside the step is whatever ``stream``/``cache`` call (``layers.blocked_attention``, or the Pallas
-kernel ``kernels.flash_attention`` where that is wired in for the backend); the printout names the backend.
+Attention (``--attention``): ``default`` runs the step as the library builds it (``layers.blocked_attention``, or
+the Pallas kernel where the library picks it for the backend); ``kernel`` forces the Pallas kernel
+(``kernels.flash_attention``: Triton on GPU, Mosaic on TPU, interpret mode on CPU) in place of
+``layers.blocked_attention`` while the step is traced, and fails if the step never called it.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
@@ -35,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evict3r_jax import config as config_lib
-from evict3r_jax import eviction, model, stream
+from evict3r_jax import eviction, layers, model, stream
 from evict3r_jax.benchmarks.streaming import random_frames
 from evict3r_jax.budgets import Budget
 
@@ -67,6 +70,28 @@ def device_memory() -> dict | None:
     return {k: int(stats[k]) for k in keep if k in stats}
 
 
+@contextlib.contextmanager
+def attention(mode: str):
+    """Yields the list of global-attention calls traced with the kernel (``kernel``), or None (``default``)."""
+    if mode == "default":
+        yield None
+        return
+    from evict3r_jax.kernels.flash_attention import flash_attention
+
+    calls = []
+
+    def kernel(q, k, v, allowed, block, with_key_totals):
+        calls.append((tuple(q.shape), tuple(k.shape), str(q.dtype), bool(with_key_totals)))
+        return flash_attention(q, k, v, allowed, block, with_key_totals)
+
+    reference = layers.blocked_attention
+    layers.blocked_attention = kernel
+    try:
+        yield calls
+    finally:
+        layers.blocked_attention = reference
+
+
 def tree_bytes(tree) -> int:
     return sum(int(x.size) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree))
 
@@ -93,9 +118,13 @@ def run(args) -> dict:
                                            window=args.window, dtype=dtype, key_block=args.key_block)
     state = make_state()
     step = stream.make_step(cfg, policy=args.policy, key_block=args.key_block)
-    t0 = time.perf_counter()
-    lowered = step.lower(params, state, pool[0])
-    t1 = time.perf_counter()
+    with attention(args.attention) as kernel_calls:
+        t0 = time.perf_counter()
+        lowered = step.lower(params, state, pool[0])
+        t1 = time.perf_counter()
+    if kernel_calls is not None and not kernel_calls:
+        raise RuntimeError("--attention kernel: the step never called layers.blocked_attention, so the kernel "
+                           "was not used; the library's attention path has changed")
     compiled = lowered.compile()
     t2 = time.perf_counter()
 
@@ -118,7 +147,7 @@ def run(args) -> dict:
     mem = device_memory()
     return dict(
         preset=args.preset, size_wh=[w, h], frames=n_frames, dtype=args.dtype, policy=args.policy,
-        budget=args.budget, tokens_per_frame=tokens, capacity_tokens_per_layer=capacity, layers=cfg.depth,
+        budget=args.budget, attention=args.attention, kernel_calls=kernel_calls, tokens_per_frame=tokens, capacity_tokens_per_layer=capacity, layers=cfg.depth,
         backend=jax.default_backend(), device=str(jax.devices()[0]),
         device_kind=getattr(jax.devices()[0], "device_kind", None),
         params=model.count_params(params), param_bytes=param_bytes, cache_bytes=cache_bytes,
@@ -140,6 +169,9 @@ def report(r: dict) -> str:
     lines = [
         f"gpu_stream: {r['preset']} at {r['size_wh'][0]}x{r['size_wh'][1]} ({r['tokens_per_frame']} tokens/frame), "
         f"{r['dtype']}, policy {r['policy']}, budget {r['budget']}, {r['frames']} frames",
+        f"attention: {r['attention']}" + ("" if r["kernel_calls"] is None else
+                                          f" (Pallas kernel traced in {len(r['kernel_calls'])} global-attention "
+                                          f"call(s), q/k {r['kernel_calls'][0][:2]})"),
         f"backend: {r['backend']} ({r['device_kind'] or r['device']})",
         f"parameters: {r['params']:,} ({r['param_bytes'] / mib:.1f} MiB); KV cache {r['cache_bytes'] / mib:.1f} MiB "
         f"({r['capacity_tokens_per_layer']} slots x {r['layers']} layers)",
@@ -174,6 +206,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="cache budget: 4000tok (tokens per layer, default), 512MB, or a fraction of --frames")
     ap.add_argument("--policy", default="evict3r", choices=sorted(eviction.POLICIES), help="(evict3r)")
     ap.add_argument("--dtype", default="bfloat16", choices=sorted(DTYPES), help="model and cache dtype (bfloat16)")
+    ap.add_argument("--attention", default="default", choices=["default", "kernel"],
+                    help="default: the library's attention; kernel: force the Pallas flash-attention kernel")
     ap.add_argument("--temp", type=float, default=1.5, help="allocation temperature (1.5)")
     ap.add_argument("--window", type=int, default=0, help="recent frames hard-protected (0)")
     ap.add_argument("--key-block", type=int, default=stream.DEFAULT_KEY_BLOCK,
