@@ -6,6 +6,7 @@ key table reads like the torch state dict); the forward functions are pure funct
 
 from __future__ import annotations
 
+import functools
 from typing import Callable
 
 import jax
@@ -174,54 +175,85 @@ def blocked_attention(q: Float[Array, "h m d"], k: Float[Array, "h c d"], v: Flo
     total of key j is sum over queries of the head-mean softmax probability, sum_q mean_h p[h, q, j]: Evict3R's
     per-key statistic. It comes from a second blocked pass with the per-row log-sum-exp, exp(s - lse), which is
     exactly the softmax, so the statistic costs no materialised attention matrix either.
+
+    Blocks with no valid key are skipped (``lax.cond``), so a step costs what the cache holds, not its
+    capacity. Under ``jax.vmap`` (a budget sweep) a batched ``cond`` would become a select that computes every
+    block for every member, so the batching rule maps the members one after another instead
+    (``_map_over_members``): each member skips its own empty blocks.
     """
-    h, m, d = q.shape
     c = k.shape[1]
     if c % block:
         raise ValueError(f"key count {c} is not a multiple of the key block {block}")
-    nb = c // block
-    kb = jnp.moveaxis(k.reshape(h, nb, block, d), 1, 0)
-    vb = jnp.moveaxis(v.reshape(h, nb, block, d), 1, 0)
-    ab = allowed.reshape(nb, block)
-    scale = d ** -0.5
+    return _blocked_attention_fn(block, with_key_totals)(q, k, v, allowed)
 
-    def logits(kblk, ablk):
-        s = jnp.einsum("hmd,hcd->hmc", q, kblk).astype(jnp.float32) * scale
+
+@functools.cache
+def _blocked_attention_fn(block: int, with_key_totals: bool):
+    fn = jax.custom_batching.custom_vmap(
+        functools.partial(_blocked_attention_impl, block=block, with_key_totals=with_key_totals))
+    fn.def_vmap(functools.partial(_map_over_members, fn))
+    return fn
+
+
+def _map_over_members(fn, axis_size: int, in_batched, *args):
+    """vmap rule: run ``fn`` member by member (``lax.map``), unbatched operands shared by all members."""
+    batched = [a for a, b in zip(args, in_batched) if b]
+
+    def one(members):
+        it = iter(members)
+        return fn(*[next(it) if b else a for a, b in zip(args, in_batched)])
+
+    out = jax.lax.map(one, batched)
+    return out, jax.tree_util.tree_map(lambda _: True, out)
+
+
+def _blocked_attention_impl(q, k, v, allowed, *, block: int, with_key_totals: bool):
+    h, m, d = q.shape
+    nb = k.shape[1] // block
+    ab = allowed.reshape(nb, block)
+    # The 1/sqrt(d) scale is applied to q once ([h, m, d]) rather than to every block of logits ([h, m, block]).
+    qs = q * jnp.asarray(d ** -0.5, q.dtype)
+
+    def key_block(x, i):  # a view of block i of [h, c, d]: no transposed copy of the whole cache
+        return jax.lax.dynamic_slice_in_dim(x, i * block, block, axis=1)
+
+    def logits(i, ablk):
+        s = jnp.einsum("hmd,hcd->hmc", qs, key_block(k, i)).astype(jnp.float32)
         return jnp.where(ablk[None, None, :], s, MASK_VALUE)
 
-    def online_update(carry, kblk, vblk, ablk):
+    def online_update(carry, i, ablk):
         mx, denom, acc = carry
-        s = logits(kblk, ablk)
+        s = logits(i, ablk)
         mx_new = jnp.maximum(mx, s.max(-1))
         p = jnp.where(ablk[None, None, :], jnp.exp(s - mx_new[..., None]), 0.0)
         corr = jnp.exp(mx - mx_new)
         denom = denom * corr + p.sum(-1)
+        vblk = key_block(v, i)
         acc = acc * corr[..., None] + jnp.einsum("hmc,hcd->hmd", p.astype(vblk.dtype), vblk).astype(jnp.float32)
         return mx_new, denom, acc
 
     def online(carry, xs):
-        kblk, vblk, ablk = xs
-        # Blocks with no valid key are skipped, so a step costs what the cache holds, not its capacity.
-        carry = jax.lax.cond(ablk.any(), lambda c: online_update(c, kblk, vblk, ablk), lambda c: c, carry)
+        i, ablk = xs
+        carry = jax.lax.cond(ablk.any(), lambda c: online_update(c, i, ablk), lambda c: c, carry)
         return carry, None
 
     init = (jnp.full((h, m), MASK_VALUE, jnp.float32), jnp.zeros((h, m), jnp.float32),
             jnp.zeros((h, m, d), jnp.float32))
-    (mx, denom, acc), _ = jax.lax.scan(online, init, (kb, vb, ab))
+    blocks = (jnp.arange(nb), ab)
+    (mx, denom, acc), _ = jax.lax.scan(online, init, blocks)
     denom = jnp.maximum(denom, jnp.finfo(jnp.float32).tiny)  # no valid key at all: output 0, not NaN
     out = (acc / denom[..., None]).astype(q.dtype)
     if not with_key_totals:
         return out, None
     lse = mx + jnp.log(denom)
 
-    def block_totals(kblk, ablk):
-        p = jnp.where(ablk[None, None, :], jnp.exp(logits(kblk, ablk) - lse[..., None]), 0.0)
+    def block_totals(i, ablk):
+        p = jnp.where(ablk[None, None, :], jnp.exp(logits(i, ablk) - lse[..., None]), 0.0)
         return p.sum((0, 1)) / p.shape[0]  # one reduction: ~2x cheaper on CPU than mean-then-sum
 
     def totals(_, xs):
-        kblk, ablk = xs
-        return None, jax.lax.cond(ablk.any(), block_totals, lambda k, a: jnp.zeros((block,), jnp.float32),
-                                  kblk, ablk)
+        i, ablk = xs
+        return None, jax.lax.cond(ablk.any(), block_totals, lambda i, a: jnp.zeros((block,), jnp.float32), i, ablk)
 
-    _, tot = jax.lax.scan(totals, None, (kb, ab))
-    return out, tot.reshape(c)
+    _, tot = jax.lax.scan(totals, None, blocks)
+    return out, tot.reshape(-1)
