@@ -176,9 +176,9 @@ def _compiler_params(backend: str, num_warps: int | None, num_stages: int | None
 
 
 @functools.partial(jax.jit, static_argnames=("block", "with_key_totals", "block_q", "block_k", "interpret",
-                                             "target", "num_warps", "num_stages"))
+                                             "target", "num_warps", "num_stages", "precision"))
 def _flash_attention(q, k, v, allowed, block, with_key_totals, block_q, block_k, interpret, target,
-                     num_warps, num_stages):
+                     num_warps, num_stages, precision=None):
     del block  # the caller's reference key block; the kernel has its own tiles
     h, m, d = q.shape
     c = k.shape[1]
@@ -194,7 +194,8 @@ def _flash_attention(q, k, v, allowed, block, with_key_totals, block_q, block_k,
         pad = ((0, 0), (0, tiles.c_pad - c), (0, tiles.d_pad - d))
         k, v = jnp.pad(k, pad), jnp.pad(v, pad)
     allowed_row = jnp.pad(allowed.astype(jnp.int32), (0, tiles.c_pad - c))[None, :]   # [1, c_pad]
-    precision = lax.Precision.HIGHEST if q.dtype == jnp.float32 else lax.Precision.DEFAULT
+    if precision is None:
+        precision = lax.Precision.HIGHEST if q.dtype == jnp.float32 else lax.Precision.DEFAULT
     kernel = functools.partial(_kernel, scale=d ** -0.5, tiles=tiles, m=m, precision=precision)
 
     in_specs = [
@@ -227,7 +228,8 @@ def _flash_attention(q, k, v, allowed, block, with_key_totals, block_q, block_k,
 
 def flash_attention(q, k, v, allowed, block: int | None = None, with_key_totals: bool = False, *,
                     block_q: int | None = None, block_k: int | None = None, interpret: bool | None = None,
-                    target: str | None = None, num_warps: int | None = None, num_stages: int | None = None):
+                    target: str | None = None, num_warps: int | None = None, num_stages: int | None = None,
+                    precision: lax.Precision | None = None):
     """Drop-in for ``layers.blocked_attention(q, k, v, allowed, block, with_key_totals)`` as a Pallas kernel.
 
     q [h, m, d], k and v [h, c, d] (cast to q's dtype; float32 or bfloat16), allowed [c] bool. Returns
@@ -236,7 +238,9 @@ def flash_attention(q, k, v, allowed, block: int | None = None, with_key_totals:
     (defaults 64 and 128, clipped to the problem; see ``plan_tiles``) and pads m, c and d itself, so any m, c, d
     work. ``interpret=None``: interpret mode exactly when the default backend is the CPU. ``target`` ("gpu" or
     "tpu") picks the tiling rules, by default from the backend (GPU rules on CPU). ``num_warps``/``num_stages``
-    are Triton's (defaults 4 and 2). Differentiation is not supported (inference only).
+    are Triton's (defaults 4 and 2). ``precision`` of both dots: by default HIGHEST for float32 inputs (IEEE
+    float32 on GPU, the reference's parity precision; ``lax.Precision.DEFAULT`` gives TF32) and DEFAULT for
+    bf16. Differentiation is not supported (inference only).
     """
     backend = jax.default_backend()
     if interpret is None:
@@ -246,4 +250,4 @@ def flash_attention(q, k, v, allowed, block: int | None = None, with_key_totals:
     if not interpret and backend == "cpu":
         raise ValueError("the compiled kernel needs a GPU or TPU backend; use interpret=True on CPU")
     return _flash_attention(q, k, v, allowed, block, bool(with_key_totals), block_q, block_k, bool(interpret),
-                            target, num_warps, num_stages)
+                            target, num_warps, num_stages, precision)
