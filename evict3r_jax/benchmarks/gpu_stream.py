@@ -147,7 +147,8 @@ def run(args) -> dict:
     mem = device_memory()
     return dict(
         preset=args.preset, size_wh=[w, h], frames=n_frames, dtype=args.dtype, policy=args.policy,
-        budget=args.budget, attention=args.attention, kernel_calls=kernel_calls, tokens_per_frame=tokens, capacity_tokens_per_layer=capacity, layers=cfg.depth,
+        budget=args.budget, attention=args.attention, kernel_calls=kernel_calls, tokens_per_frame=tokens,
+        capacity_tokens_per_layer=capacity, layers=cfg.depth,
         backend=jax.default_backend(), device=str(jax.devices()[0]),
         device_kind=getattr(jax.devices()[0], "device_kind", None),
         params=model.count_params(params), param_bytes=param_bytes, cache_bytes=cache_bytes,
