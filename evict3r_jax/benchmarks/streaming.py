@@ -3,6 +3,7 @@
     evict3r-jax benchmark                          # config.mid() at 518 wide x 392 high, 8 frames, JAX only
     STREAMVGGT_SRC=/path/StreamVGGT/src evict3r-jax benchmark       # ... and upstream torch on the same weights
     python -m evict3r_jax.benchmarks.streaming --upstream-src /path/StreamVGGT/src --threads 2
+    evict3r-jax benchmark --breakdown --frames 16 --threads 1      # per component, both sides, FLOPs and rates
 
 What is timed:
   * JAX: the step is compiled ahead of time (``lower`` and ``compile`` reported separately), run once untimed on a
@@ -351,6 +352,34 @@ def pin_cpus(n: int) -> list[int]:
     return cpus
 
 
+def breakdown_main(args) -> int:
+    """``--breakdown``: the per-component table of one step (JAX, and upstream when its source is given)."""
+    from evict3r_jax import model as model_lib
+    from evict3r_jax.benchmarks import breakdown
+
+    cfg = config_lib.preset(args.preset)
+    config_lib.check_image_size(cfg, args.height, args.width)
+    upstream_src = None if args.no_upstream else args.upstream_src
+    torch_model = None
+    if upstream_src:
+        import torch
+
+        torch.set_num_threads(args.threads)
+        torch_model = build_upstream_model(upstream_src, cfg, args.seed)
+        params = upstream_params(torch_model, cfg)
+    else:
+        params = model_lib.init_params(cfg, seed=args.seed)
+    result = breakdown.run_breakdown(cfg, params, (args.height, args.width), args.frames, torch_model,
+                                     repeats=max(args.repeats, 2), seed=args.seed)
+    result["threads"] = thread_settings(args.threads)
+    result["peak_rss_mb"] = peak_rss_mb()
+    print(f"threads: {result['threads']}; peak RSS {result['peak_rss_mb']:.0f} MiB (both sides in one process)")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=1)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="evict3r-jax benchmark", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -367,9 +396,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--camera-mode", default="upstream", choices=["upstream", "per_iteration"])
     ap.add_argument("--repeats", type=int, default=1, help="timed streams per side; per frame the minimum (1)")
     ap.add_argument("--json", help="also write the results to this JSON file")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="time each component of the step over a cache of FRAMES-1 frames on both sides, with "
+                         "counted FLOPs and the rate its own matmul/conv shapes reach alone (benchmarks/breakdown.py)")
     args = ap.parse_args(argv)
     if not args.no_pin and hasattr(os, "sched_setaffinity"):
         pin_cpus(args.threads)  # before the JAX backend and torch start their thread pools
+    if args.threads == 1 and "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+        # One core for both sides: XLA's intra-op pool would otherwise time-slice two threads on it. The
+        # backend starts on first use, so setting the flag here (before any computation) still takes effect.
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+    if args.breakdown:
+        return breakdown_main(args)
     result = run_benchmark(config_lib.preset(args.preset), height=args.height, width=args.width,
                            frames=args.frames, seed=args.seed,
                            upstream_src=None if args.no_upstream else args.upstream_src, threads=args.threads,
