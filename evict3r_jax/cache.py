@@ -94,12 +94,32 @@ def free_slots(valid: Bool[Array, "C"], count: int) -> Int[Array, "count"]:
     return jnp.nonzero(~valid, size=count, fill_value=valid.shape[0])[0]
 
 
-def global_attention_over_cache(frame_index: Int[Array, ""], key_block: int, with_stats: bool):
+ATTENTION_KERNELS = ("auto", "blocked", "flash")
+
+
+def cache_attention_fn(kernel: str = "auto"):
+    """The attention over the cache: ``"blocked"`` (``layers.blocked_attention``, XLA ops, the CPU path),
+    ``"flash"`` (the Pallas kernel, statistic from the same kernel; interpret mode on CPU, for tests) or
+    ``"auto"``: flash on GPU/TPU, blocked on CPU. Both have the same contract and give the same tokens."""
+    if kernel not in ATTENTION_KERNELS:
+        raise ValueError(f"attention kernel must be one of {ATTENTION_KERNELS}, got {kernel!r}")
+    if kernel == "auto":
+        kernel = "blocked" if jax.default_backend() == "cpu" else "flash"
+    if kernel == "blocked":
+        return layers.blocked_attention
+    from evict3r_jax.kernels.flash_attention import flash_attention
+
+    return flash_attention
+
+
+def global_attention_over_cache(frame_index: Int[Array, ""], key_block: int, with_stats: bool,
+                                kernel: str = "auto"):
     """Streaming global attention: write the frame's keys/values into free slots, attend over all valid slots.
 
     The attention state is (cache, stats [L, C]); with ``with_stats`` each layer's row of ``stats`` receives
-    the per-key statistic of this step (``layers.blocked_attention``), computed blockwise and exactly.
+    the per-key statistic of this step, computed blockwise and exactly (``cache_attention_fn(kernel)``).
     """
+    attention = cache_attention_fn(kernel)
 
     def core(q, k, v, layer, state):
         kv, stats = state
@@ -113,8 +133,8 @@ def global_attention_over_cache(frame_index: Int[Array, ""], key_block: int, wit
             token_id=kv.token_id.at[layer, slots].set(jnp.arange(n, dtype=jnp.int32), mode="drop"),
         )
         capacity = kv.valid.shape[1]
-        out, totals = layers.blocked_attention(q[0], kv.k[layer].astype(q.dtype), kv.v[layer].astype(q.dtype),
-                                               kv.valid[layer], min(key_block, capacity), with_stats)
+        out, totals = attention(q[0], kv.k[layer].astype(q.dtype), kv.v[layer].astype(q.dtype), kv.valid[layer],
+                                min(key_block, capacity), with_stats)
         if with_stats:
             stats = stats.at[layer].set(totals)
         return out[None], (kv, stats)

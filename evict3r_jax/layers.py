@@ -136,6 +136,18 @@ def attention_weights(q: Float[Array, "... h m d"], k: Float[Array, "... h c d"]
 
 
 def attend(q, k, v, allowed=None) -> Float[Array, "... h m d"]:
+    """Softmax attention with the [..., m, c] scores materialised (short key axes: frames, DINO, camera).
+
+    On GPU an unmasked call goes to ``jax.nn.dot_product_attention`` (cuDNN's fused kernel where the dtype
+    allows); on CPU the einsum/softmax form, which XLA fuses into one kernel and which measured faster there
+    than dot_product_attention's XLA lowering (22 vs 57 ms for 6 heads x 1041 tokens on one core).
+    """
+    if allowed is None and jax.default_backend() == "gpu" and q.ndim >= 3:
+        swap = lambda x: jnp.swapaxes(x, -3, -2)  # [..., h, n, d] -> [..., n, h, d]
+        lead = q.shape[:-3]
+        flat = lambda x: swap(x).reshape(-1, *swap(x).shape[-3:])
+        o = jax.nn.dot_product_attention(flat(q), flat(k), flat(v).astype(q.dtype))
+        return swap(o.reshape(*lead, *o.shape[-3:]))
     w = attention_weights(q, k, allowed).astype(v.dtype)
     return jnp.einsum("...mc,...cd->...md", w, v)
 

@@ -110,7 +110,7 @@ def apply_eviction(policy: eviction.Policy, state_kv: cache.KVCache, ev: evictio
 
 def step(params: dict, state: cache.StreamState, frame: Float[Array, "h w 3"], *, cfg: ModelConfig,
          policy: str = "none", camera_mode: str = "upstream", key_block: int = DEFAULT_KEY_BLOCK,
-         collect: tuple[int, ...] | None = None) -> tuple[dict, cache.StreamState]:
+         collect: tuple[int, ...] | None = None, attention: str = "auto") -> tuple[dict, cache.StreamState]:
     """One frame through the aggregator (over the KV cache), the heads, then the eviction policy.
 
     Outputs: depth [h, w], depth_conf [h, w], world_points [h, w, 3], world_points_conf [h, w], pose_enc [9],
@@ -118,6 +118,7 @@ def step(params: dict, state: cache.StreamState, frame: Float[Array, "h w 3"], *
     target and clipped tokens, overflow (a frame that did not fit: policy "none" past its capacity), and the
     camera cache's occupancy and dropped frame. With ``collect`` (layer indices, a superset of what the heads
     read), ``layers`` [len(collect), p, 2*embed] carries those aggregator outputs, for parity checks.
+    ``attention`` picks the cache attention (``cache.cache_attention_fn``: the Pallas kernel on GPU/TPU).
     """
     pol = eviction.get_policy(policy)
     if state.eviction.cum.dtype != jnp.dtype(pol.cum_dtype):
@@ -136,7 +137,8 @@ def step(params: dict, state: cache.StreamState, frame: Float[Array, "h w 3"], *
     stats0 = jnp.zeros(state.kv.valid.shape, jnp.float32)
     layer_out, (kv, key_stats) = aggregator.run_blocks(
         p_agg, cfg, tokens[None], aggregator.token_positions(cfg, h, w),
-        cache.global_attention_over_cache(t, key_block, pol.needs_stats), (state.kv, stats0), collect)
+        cache.global_attention_over_cache(t, key_block, pol.needs_stats, attention), (state.kv, stats0),
+        collect)
     cam, slots, dropped = cache.claim_camera_slots(state.camera, cfg.camera_iterations)
     last = layer_out[collect.index(cfg.depth - 1)].astype(jnp.float32)          # [b=1, s=1, p, 2d]
     encs, cam = camera.camera_head(params["camera_head"], cfg, last,
@@ -164,10 +166,10 @@ def step(params: dict, state: cache.StreamState, frame: Float[Array, "h w 3"], *
 
 
 def make_step(cfg: ModelConfig, *, policy: str = "none", camera_mode: str = "upstream",
-              key_block: int = DEFAULT_KEY_BLOCK, collect: tuple[int, ...] | None = None):
+              key_block: int = DEFAULT_KEY_BLOCK, collect: tuple[int, ...] | None = None, attention: str = "auto"):
     """The jitted step for a config and policy, with the state donated (updated in place)."""
     fn = functools.partial(step, cfg=cfg, policy=policy, camera_mode=camera_mode, key_block=key_block,
-                           collect=collect)
+                           collect=collect, attention=attention)
     return jax.jit(fn, donate_argnums=(1,))
 
 

@@ -82,3 +82,24 @@ def test_run_stream_rejects_bad_frames(tiny):
         list(stream.run_stream(params, cfg, frames(2), capacity_frames=1))
     with pytest.raises(ValueError, match="multiples of 14"):
         stream.init_state(cfg, (40, 56), capacity_frames=2)
+
+
+def test_flash_kernel_step_equals_blocked_step(tiny):
+    """The GPU/TPU cache attention (Pallas kernel, interpret mode here) keeps the same tokens and outputs."""
+    from evict3r_jax.budgets import Budget
+
+    cfg, params = tiny
+    results = {}
+    for attention in ("blocked", "flash"):
+        state = stream.init_state(cfg, (42, 56), policy="evict3r", budget=Budget.tokens(30))
+        step_fn = stream.make_step(cfg, policy="evict3r", attention=attention)
+        depths = []
+        for f in frames(4):
+            out, state = step_fn(params, state, jnp.asarray(f))
+            depths.append(np.asarray(out["depth"]))
+        assert int(np.asarray(out["stats"]["evicted"]).sum()) > 0  # eviction ran, so the statistic mattered
+        results[attention] = (np.stack(depths), np.asarray(state.kv.valid))
+    assert rel_err(results["flash"][0], results["blocked"][0]) < 1e-5
+    np.testing.assert_array_equal(results["flash"][1], results["blocked"][1])
+    with pytest.raises(ValueError, match="attention kernel"):
+        cache.cache_attention_fn("nope")
