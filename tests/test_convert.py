@@ -116,3 +116,31 @@ def test_pth_and_safetensors_files_load_to_the_same_params(tmp_path, tiny_sd):
         np.testing.assert_array_equal(x, y)
     with pytest.raises(FileNotFoundError, match="checkpoint not found"):
         load_torch_state_dict(tmp_path / "missing.pth")
+
+
+def test_conversion_releases_the_mapped_file_and_moves_leaf_by_leaf(tmp_path):
+    """The memory bound of converting on the fly: a converted tensor's pages of the memory-mapped .pth are given
+    back, a tensor with memory of its own is left alone, and to_device empties the host tree as it copies."""
+    import jax
+    import torch
+
+    from weights_convert.convert import file_backed_mappings, load_torch_state_dict, release_source_pages, to_device
+
+    def resident_mb():
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+    torch.save({"w": torch.randn(4096, 4096)}, tmp_path / "big.pth")  # 64 MiB
+    mapped = load_torch_state_dict(tmp_path / "big.pth")["w"]
+    float(mapped.sum())                                                 # touch every page
+    before = resident_mb()
+    release_source_pages(mapped, file_backed_mappings())
+    assert before - resident_mb() > 48
+    assert float(mapped[0, 0]) == float(torch.load(tmp_path / "big.pth")["w"][0, 0])  # still readable
+    own = torch.ones(1024, 1024)
+    release_source_pages(own, file_backed_mappings())
+    assert float(own.sum()) == 1024 * 1024
+    host = {"a": {"b": np.arange(6, dtype=np.float32)}, "c": np.ones(3, np.float32)}
+    device = to_device(host)
+    assert host == {} and isinstance(device["a"]["b"], jax.Array)
+    np.testing.assert_array_equal(np.asarray(device["a"]["b"]), np.arange(6))

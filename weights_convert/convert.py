@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import logging
 import os
 from dataclasses import dataclass, field
@@ -126,15 +128,83 @@ def convert_state_dict(state_dict: Mapping[str, object], cfg: ModelConfig, targe
     if not report.ok:
         raise ConversionError("checkpoint does not match the config:\n" + report.summary())
     leaves = _flat_leaves(target)
-    out = {p: np.zeros(leaf.shape, np.float32) for p, leaf in leaves.items()}
+    # np.empty: pages are touched only when a tensor is written, and every slot is written (plan checked it).
+    out = {p: np.empty(leaf.shape, np.float32) for p, leaf in leaves.items()}
+    file_maps = file_backed_mappings()
     for key, path, layer, layout in placements:
-        value = rules.to_jax_layout(_to_numpy(state_dict[key]), layout)
+        source = state_dict[key]
+        value = rules.to_jax_layout(_to_numpy(source), layout)
         if layer is None:
             out[path][...] = value
         else:
             out[path][layer] = value
+        del value
+        release_source_pages(source, file_maps)
     log.info("converted: %s", report.summary().splitlines()[0])
     return _unflatten(out), report
+
+
+def file_backed_mappings() -> list[tuple[int, int]]:
+    """(start, end) of this process's memory mappings backed by a regular file (Linux; [] elsewhere)."""
+    try:
+        with open("/proc/self/maps") as f:
+            lines = f.readlines()
+    except OSError:
+        return []
+    ranges = []
+    for line in lines:
+        fields = line.split(maxsplit=5)
+        if len(fields) == 6 and fields[5].startswith("/"):
+            start, end = (int(x, 16) for x in fields[0].split("-"))
+            ranges.append((start, end))
+    return ranges
+
+
+def release_source_pages(tensor, file_maps: list[tuple[int, int]]) -> None:
+    """Give back the resident pages of a converted tensor of a memory-mapped checkpoint.
+
+    ``torch.load(mmap=True)`` maps the file privately; the pages a conversion reads stay resident (and count in
+    the process's RSS) until the mapping goes. Dropping them tensor by tensor (madvise DONTNEED; a later read
+    would fetch them from the file again) keeps the peak near the converted parameters alone, not the
+    parameters plus the whole file. A no-op for numpy arrays, tensors whose memory is not a file mapping (their
+    memory is their own), or off Linux.
+    """
+    storage = getattr(tensor, "untyped_storage", None)
+    if storage is None or not hasattr(os, "sysconf"):
+        return
+    try:
+        start, size = storage().data_ptr(), storage().nbytes()
+    except (AttributeError, RuntimeError):
+        return
+    if not any(lo <= start and start + size <= hi for lo, hi in file_maps):
+        return
+    page = os.sysconf("SC_PAGE_SIZE")
+    first, last = -(-start // page) * page, (start + size) // page * page  # whole pages inside the tensor
+    if last > first:
+        _libc().madvise(ctypes.c_void_p(first), ctypes.c_size_t(last - first), MADV_DONTNEED)
+
+
+MADV_DONTNEED = 4
+
+
+@functools.cache
+def _libc():
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.madvise.argtypes = (ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int)
+    return libc
+
+
+def to_device(tree: dict, device=None) -> dict:
+    """Move a nested dict of numpy leaves to the device one leaf at a time, dropping each host leaf once it is
+    copied (the dict is emptied as it goes), so host + device never hold more than the tree plus one leaf.
+    ``jax.device_put`` of the whole tree would hold both copies at once (2x the parameters at peak)."""
+    device = device or jax.devices()[0]
+    out = {}
+    for name in list(tree):
+        value = tree.pop(name)
+        out[name] = to_device(value, device) if isinstance(value, dict) else jax.device_put(value, device)
+        del value
+    return out
 
 
 def _to_numpy(x) -> np.ndarray:

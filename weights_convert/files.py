@@ -16,7 +16,8 @@ from pathlib import Path
 
 from evict3r_jax import config as config_lib
 from weights_convert.checkpoint import save_checkpoint
-from weights_convert.convert import ConversionError, ConversionReport, convert_state_dict, load_torch_state_dict, plan
+from weights_convert.convert import (ConversionError, ConversionReport, convert_state_dict, load_torch_state_dict, plan,
+                                     to_device)
 
 REPORT_ITEMS_SHOWN = 12
 
@@ -132,5 +133,6 @@ def convert_file(source: str | os.PathLike, destination: str | os.PathLike, pres
     except ValueError as error:
         raise ConversionError(f"option --preset: {error}") from None
     params, report = convert_torch_file(source, cfg, list_all)
-    save_checkpoint(destination, params, cfg)
+    # Leaf by leaf onto the device first: orbax saves device arrays without an extra host copy of the tree.
+    save_checkpoint(destination, to_device(params), cfg)
     return report

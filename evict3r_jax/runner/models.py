@@ -154,7 +154,10 @@ def load_model(checkpoint: str | os.PathLike | None = None, preset: str | None =
         return LoadedModel(params, cfg, name, str(checkpoint), str(entry))
     logger.info("converting %s onto preset %s (cached in %s)", path, name, entry)
     params, report = convert_torch_checkpoint(path, cfg)
+    from weights_convert.convert import to_device
     from weights_convert.files import describe_report, report_dict
+
+    params = to_device(params)  # leaf by leaf: host and device never both hold the whole tree
 
     logger.info("%s", describe_report(report))
     _cache_conversion(params, cfg, entry)
