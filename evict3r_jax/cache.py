@@ -95,6 +95,20 @@ def free_slots(valid: Bool[Array, "C"], count: int) -> Int[Array, "count"]:
 
 
 ATTENTION_KERNELS = ("auto", "blocked", "flash")
+# Keys per block of the blocked attention when the capacity allows it (capacities above the stream's key_block
+# are multiples of it, so of this too). Measured on one core, 6 heads x 1041 queries over 16 frames of keys:
+# blocks of 1024 / 512 / 256 / 128 keys took 391 / 322 / 306 / 299 ms (428 / 334 / 309 / 299 on a rerun), with
+# the statistic 575 / 489 / 460 / 441: a [heads, queries, block] tile that stays in cache beats fewer, larger
+# steps. 256 keeps the scan short and skips empty cache space at a finer grain.
+ATTENTION_BLOCK = 256
+
+
+def attention_block(capacity: int, key_block: int) -> int:
+    """The block the cache attention runs with: ATTENTION_BLOCK where it divides the capacity, else one block
+    of min(key_block, capacity) keys (as small caches are not rounded)."""
+    if capacity > ATTENTION_BLOCK and capacity % ATTENTION_BLOCK == 0:
+        return ATTENTION_BLOCK
+    return min(key_block, capacity)
 
 
 def cache_attention_fn(kernel: str = "auto"):
@@ -134,7 +148,7 @@ def global_attention_over_cache(frame_index: Int[Array, ""], key_block: int, wit
         )
         capacity = kv.valid.shape[1]
         out, totals = attention(q[0], kv.k[layer].astype(q.dtype), kv.v[layer].astype(q.dtype), kv.valid[layer],
-                                min(key_block, capacity), with_stats)
+                                attention_block(capacity, key_block), with_stats)
         if with_stats:
             stats = stats.at[layer].set(totals)
         return out[None], (kv, stats)

@@ -201,7 +201,7 @@ def jax_components(params: dict, cfg: ModelConfig, frame, state: cache.StreamSta
     def attention_core(with_stats):
         def run(q, k, v, valid):
             def body(_, xs):
-                return None, layers.blocked_attention(*xs, min(key_block, capacity), with_stats)
+                return None, layers.blocked_attention(*xs, cache.attention_block(capacity, key_block), with_stats)
             return jax.lax.scan(body, None, (q, k, v, valid))[1]
         return run
 
@@ -312,10 +312,13 @@ def measure_torch(model, frames: np.ndarray) -> dict[str, tuple[float, float]]:
                 in_global[0] = False
         return [module.register_forward_pre_hook(pre), module.register_forward_hook(post)]
 
+    frame_starts: list[tuple[float, float]] = []
+
     def frame_start(mod, args, kwargs=None):
         if current:
             per_frame.append(dict(current))
         current.clear()
+        frame_starts.append((time.perf_counter(), time.process_time()))
 
     handles = [agg.register_forward_pre_hook(frame_start)]
     handles += timed("patch embed", agg.patch_embed)
@@ -342,16 +345,18 @@ def measure_torch(model, frames: np.ndarray) -> dict[str, tuple[float, float]]:
             model.inference(views[:2])  # warm-up
             per_frame.clear()
             current.clear()
-            wall0, cpu0 = time.perf_counter(), time.process_time()
+            frame_starts.clear()
             model.inference(views)
-            total = (1e3 * (time.perf_counter() - wall0) / len(frames), 1e3 * (time.process_time() - cpu0) / len(frames))
+            wall1, cpu1 = time.perf_counter(), time.process_time()
     finally:
         F.scaled_dot_product_attention = sdpa
         for hnd in handles:
             hnd.remove()
     per_frame.append(dict(current))
     last = per_frame[-1]
-    last["whole step (mean per frame of inference())"] = total
+    # The last frame from its aggregator call to the return of inference(): the whole step over the same cache.
+    last["whole step (last frame of inference())"] = (1e3 * (wall1 - frame_starts[-1][0]),
+                                                      1e3 * (cpu1 - frame_starts[-1][1]))
     return last
 
 
@@ -362,7 +367,7 @@ def measure_torch(model, frames: np.ndarray) -> dict[str, tuple[float, float]]:
 TORCH_NAME = {"frame blocks": "frame blocks", "global blocks (no statistic)": "global blocks",
               "  global attention core": "global attention core", "camera head": "camera head",
               "depth head": "depth head", "point head": "point head",
-              "whole step (jit, as streamed)": "whole step (mean per frame of inference())"}
+              "whole step (jit, as streamed)": "whole step (last frame of inference())"}
 
 
 def torch_key(name: str) -> str | None:
