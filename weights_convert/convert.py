@@ -25,7 +25,7 @@ class ConversionError(ValueError):
 @dataclass
 class ConversionReport:
     mapped: int = 0
-    skipped: list[str] = field(default_factory=list)      # recognised, not ported (track head)
+    skipped: list[str] = field(default_factory=list)      # recognised by a skip rule, not ported
     unmapped: list[str] = field(default_factory=list)     # no rule matches, or the target leaf does not exist
     unfilled: list[str] = field(default_factory=list)     # JAX leaves (or stacked layers) no key filled
     mismatched: list[str] = field(default_factory=list)   # "key: torch shape vs expected shape"
@@ -36,7 +36,7 @@ class ConversionReport:
         return not (self.unmapped or self.unfilled or self.mismatched or self.duplicated)
 
     def summary(self) -> str:
-        lines = [f"mapped {self.mapped} keys; skipped {len(self.skipped)} (not ported: track head); "
+        lines = [f"mapped {self.mapped} keys; skipped {len(self.skipped)} (recognised, not ported); "
                  f"unmapped {len(self.unmapped)}; unfilled {len(self.unfilled)}; "
                  f"shape mismatches {len(self.mismatched)}; duplicates {len(self.duplicated)}"]
         for name, items in (("unmapped source keys", self.unmapped), ("unfilled target leaves", self.unfilled),
