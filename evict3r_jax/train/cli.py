@@ -38,6 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warmup", type=int, default=d.warmup, help="linear warmup steps")
     p.add_argument("--weight-decay", type=float, default=d.weight_decay)
     p.add_argument("--clip-norm", type=float, default=d.clip_norm, help="global gradient-norm clip")
+    p.add_argument("--scale-anchor", type=float, default=d.scale_anchor,
+                   help="weight of the scale anchor on predicted depth/points (0 = upstream's loss exactly)")
+    p.add_argument("--no-fit", action="store_true",
+                   help="regress the normalised targets directly instead of upstream's scale-and-shift fit")
     p.add_argument("--freeze", default="", help=f"comma-separated groups {sorted(trainer.FREEZE_GROUPS)} "
                                                 "or params-tree prefixes that get no update")
     p.add_argument("--seed", type=int, default=d.seed, help="init and data seed")
@@ -55,7 +59,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     opts = trainer.TrainOptions(
         preset=args.preset, init=args.init, steps=args.steps, batch=args.batch, frames=args.frames,
         size=args.size, lr=args.lr, min_lr_ratio=args.min_lr_ratio, warmup=args.warmup,
-        weight_decay=args.weight_decay, clip_norm=args.clip_norm,
+        weight_decay=args.weight_decay, clip_norm=args.clip_norm, scale_anchor=args.scale_anchor, fit=not args.no_fit,
         freeze=tuple(f for f in args.freeze.split(",") if f), seed=args.seed, out=args.out,
         checkpoint_every=args.checkpoint_every, log_every=args.log_every, progress=not args.no_progress,
         stop_at=args.stop_at)

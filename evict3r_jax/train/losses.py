@@ -112,12 +112,17 @@ def normal_loss_multi_scale(pred: Float[Array, "b h w 3"], gt: Float[Array, "b h
 
 
 def dense_loss(pred: Float[Array, "b h w c"], gt: Float[Array, "b h w c"], conf: Float[Array, "b h w"],
-               valid: Bool[Array, "b h w"], alpha: float = CONF_ALPHA) -> Float[Array, ""]:
-    """Upstream ``DepthOrPmapLoss`` (training mode) for one frame: c = 1 is depth, c = 3 a point map."""
-    pred_n = normalise_by_mean_norm(pred, valid)
-    gt_n = normalise_by_mean_norm(gt, valid)
-    scale, shift = fit_scale_shift(pred_n, gt_n)
-    fitted = pred_n * scale + shift
+               valid: Bool[Array, "b h w"], alpha: float = CONF_ALPHA, fit: bool = True) -> Float[Array, ""]:
+    """Upstream ``DepthOrPmapLoss`` (training mode) for one frame: c = 1 is depth, c = 3 a point map.
+
+    fit=False compares the prediction with the (already normalised) target as it is, the VGGT paper's
+    regression, instead of normalising both and fitting a scale and shift first (see streamvggt_loss)."""
+    if fit:
+        gt_n = normalise_by_mean_norm(gt, valid)
+        scale, shift = fit_scale_shift(normalise_by_mean_norm(pred, valid), gt_n)
+        fitted = normalise_by_mean_norm(pred, valid) * scale + shift
+    else:
+        fitted, gt_n = pred, gt
     conf = jnp.maximum(conf, 1e-6)
     main = _masked_mean(conf[..., None] * jnp.abs(fitted - gt_n), valid[..., None])
     if pred.shape[-1] == 1:
@@ -128,28 +133,56 @@ def dense_loss(pred: Float[Array, "b h w c"], gt: Float[Array, "b h w c"], conf:
     return main + gradient + reg
 
 
-def _per_frame_mean(pred, gt, conf, valid):
+def _per_frame_mean(pred, gt, conf, valid, fit=True):
     """dense_loss of each frame s (all batch elements together), averaged over frames; inputs [b, s, ...]."""
-    terms = [dense_loss(pred[:, s], gt[:, s], conf[:, s], valid[:, s]) for s in range(pred.shape[1])]
+    terms = [dense_loss(pred[:, s], gt[:, s], conf[:, s], valid[:, s], fit=fit) for s in range(pred.shape[1])]
     return jnp.mean(jnp.stack(terms))
 
 
-def streamvggt_loss(pred: dict, target: dict) -> tuple[Float[Array, ""], dict]:
+def scale_anchor_loss(pred: Float[Array, "b s h w c"], gt: Float[Array, "b s h w c"],
+                      valid: Bool[Array, "b s h w"]) -> Float[Array, ""]:
+    """Mean over frames of log(mean norm of pred / mean norm of gt)^2 over valid pixels: zero when each
+    predicted map has its target's scale."""
+    def mean_norm(x):
+        return jnp.sum(_norm(x) * valid, axis=(2, 3)) / jnp.maximum(jnp.sum(valid, axis=(2, 3)), 1)
+
+    ratio = mean_norm(pred) / jnp.maximum(mean_norm(gt), 1e-12)
+    return jnp.mean(jnp.log(jnp.maximum(ratio, 1e-12)) ** 2)
+
+
+def streamvggt_loss(pred: dict, target: dict, scale_anchor: float = 0.0,
+                    fit: bool = True) -> tuple[Float[Array, ""], dict]:
     """Total loss and its weighted terms.
 
     pred: the clip forward's outputs (depth [b, s, h, w], depth_conf, world_points [b, s, h, w, 3],
     world_points_conf, pose_enc [b, s, 9]); target: depth, world_points, pose_enc, valid [b, s, h, w] (bool),
     already normalised (:func:`normalise_targets`).
+
+    scale_anchor: weight of :func:`scale_anchor_loss` on the predicted depth and points (0, upstream's loss,
+    by default). Upstream fine-tunes from a teacher whose outputs already have the normalised scale; its dense
+    terms divide the prediction by its own mean norm, so nothing holds the scale of a model trained from
+    scratch, whose depth and point pre-activations then drift until ``exp`` overflows. The anchor pins the
+    scale without changing the scale-invariant terms.
+
+    fit: upstream's per-frame normalisation and closed-form scale and shift of the dense terms (default). The fit
+    admits a negative scale, so a model trained from scratch may learn depth whose structure is inverted (it
+    fits as well); fit=False regresses the normalised targets directly, as the VGGT paper's loss.
     """
     valid = target["valid"]
     # Upstream falls back to every pixel when a frame has no valid pixel in the whole batch.
     valid = jnp.where(jnp.any(valid, axis=(0, 2, 3), keepdims=True), valid, True)
     terms = {
         "camera": camera_loss(pred["pose_enc"], target["pose_enc"]),
-        "depth": _per_frame_mean(pred["depth"][..., None], target["depth"][..., None], pred["depth_conf"], valid),
-        "points": _per_frame_mean(pred["world_points"], target["world_points"], pred["world_points_conf"], valid),
+        "depth": _per_frame_mean(pred["depth"][..., None], target["depth"][..., None], pred["depth_conf"], valid,
+                                 fit),
+        "points": _per_frame_mean(pred["world_points"], target["world_points"], pred["world_points_conf"], valid,
+                                  fit),
     }
     weighted = {name: TERM_WEIGHTS[name] * value for name, value in terms.items()}
+    if scale_anchor:
+        weighted["scale"] = scale_anchor * (
+            scale_anchor_loss(pred["depth"][..., None], target["depth"][..., None], valid)
+            + scale_anchor_loss(pred["world_points"], target["world_points"], valid))
     return sum(weighted.values()), weighted
 
 

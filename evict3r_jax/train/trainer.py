@@ -53,6 +53,9 @@ class TrainOptions:
       lr, min_lr_ratio, warmup, weight_decay, b1, b2, clip_norm: AdamW with linear warmup to ``lr``, cosine
         decay to ``lr * min_lr_ratio``, gradient clipping by global norm (upstream: betas 0.9/0.95, wd 0.05, clip
         1.0); weight decay applies to kernels only (not biases, norms, tokens), as upstream's param groups.
+      scale_anchor: weight of losses.scale_anchor_loss (0 gives upstream's loss exactly; from scratch the
+        prediction's scale must be held, see losses.streamvggt_loss).
+      fit: upstream's scale-and-shift fit in the dense terms (False: direct regression, see losses).
       freeze: parameter groups (FREEZE_GROUPS keys or tree prefixes) that get no update.
       out: run directory (checkpoints/, metrics.jsonl, options.json); checkpoint_every, keep: orbax cadence.
       stop_at: end this invocation after that step, with a checkpoint (run the same command again to go on):
@@ -72,6 +75,8 @@ class TrainOptions:
     b1: float = 0.9
     b2: float = 0.95
     clip_norm: float = 1.0
+    scale_anchor: float = 1.0
+    fit: bool = True
     freeze: tuple[str, ...] = ()
     seed: int = 0
     out: str = "runs/train"
@@ -126,17 +131,18 @@ def make_optimizer(opts: TrainOptions, params: dict) -> optax.GradientTransforma
     return optax.apply_if_finite(labelled, max_consecutive_errors=50)
 
 
-def loss_fn(params: dict, batch: dict, cfg: config.ModelConfig):
+def loss_fn(params: dict, batch: dict, cfg: config.ModelConfig, scale_anchor: float = 0.0, fit: bool = True):
     target = losses.normalise_targets(batch["depth"], batch["world_points"], batch["pose_enc"], batch["valid"])
     pred = model.forward(params, batch["images"], cfg=cfg)
-    return losses.streamvggt_loss(pred, target)
+    return losses.streamvggt_loss(pred, target, scale_anchor, fit)
 
 
-def make_train_step(cfg: config.ModelConfig, optimizer: optax.GradientTransformation):
+def make_train_step(cfg: config.ModelConfig, optimizer: optax.GradientTransformation, scale_anchor: float = 0.0,
+                    fit: bool = True):
     """jit-compiled ``(params, opt_state, batch) -> (params, opt_state, metrics)``; params and state donated."""
 
     def step(params, opt_state, batch):
-        (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, cfg)
+        (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, cfg, scale_anchor, fit)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
         return params, opt_state, {"loss": loss, **terms, "grad_norm": optax.global_norm(grads),
@@ -148,7 +154,7 @@ def make_train_step(cfg: config.ModelConfig, optimizer: optax.GradientTransforma
 @functools.lru_cache(maxsize=8)
 def _compiled_step(cfg: config.ModelConfig, opts: TrainOptions):
     optimizer = make_optimizer(opts, model.abstract_params(cfg))
-    return optimizer, make_train_step(cfg, optimizer)
+    return optimizer, make_train_step(cfg, optimizer, opts.scale_anchor, opts.fit)
 
 
 def compiled_step(cfg: config.ModelConfig, opts: TrainOptions):
@@ -156,6 +162,27 @@ def compiled_step(cfg: config.ModelConfig, opts: TrainOptions):
     (so a resumed or repeated run in one process compiles once)."""
     return _compiled_step(cfg, dataclasses.replace(opts, **{f: TrainOptions.__dataclass_fields__[f].default
                                                             for f in CADENCE_FIELDS}))
+
+
+def step_memory(opts: TrainOptions) -> dict[str, int]:
+    """What XLA's compiled train step of these options needs, without allocating anything: bytes of the
+    arguments (params, optimizer state, batch), outputs, and temporaries (activations kept for the backward
+    pass), from ``memory_analysis()`` of the compiled step on the default backend."""
+    cfg = config.preset(opts.preset)
+    abstract = model.abstract_params(cfg)
+    optimizer = make_optimizer(opts, abstract)
+    width, height = opts.size
+    b, s = opts.batch, opts.frames
+    batch = {"images": jax.ShapeDtypeStruct((b, s, height, width, 3), jnp.float32),
+             "depth": jax.ShapeDtypeStruct((b, s, height, width), jnp.float32),
+             "world_points": jax.ShapeDtypeStruct((b, s, height, width, 3), jnp.float32),
+             "valid": jax.ShapeDtypeStruct((b, s, height, width), jnp.bool_),
+             "pose_enc": jax.ShapeDtypeStruct((b, s, 9), jnp.float32)}
+    step = make_train_step(cfg, optimizer, opts.scale_anchor, opts.fit)
+    compiled = step.lower(abstract, jax.eval_shape(optimizer.init, abstract), batch).compile()
+    stats = compiled.memory_analysis()
+    return {"argument_bytes": int(stats.argument_size_in_bytes), "output_bytes": int(stats.output_size_in_bytes),
+            "temp_bytes": int(stats.temp_size_in_bytes), "parameters": model.count_params(abstract)}
 
 
 def initial_params(opts: TrainOptions, cfg: config.ModelConfig) -> dict:

@@ -1,0 +1,178 @@
+"""Evict3R's claim measured with the trained model: accuracy against cache memory, per policy, on held-out
+generated sequences.
+
+    python -m evict3r_jax.train.claim --sequences 8 --frames 64 --out runs/claim   # shipped weights
+
+Every sequence (held-out seeds, the whole camera path over ``frames`` frames) is streamed once with the full
+cache (policy ``none``) and, per policy, once through one batched sweep of every budget P (``sweep.init_sweep`` +
+``sweep.make_sweep_step``: one compiled, vmapped step; ``Budget.fraction(P, T)`` with the sequence's T, as the
+eval runner does). Per method: depth Abs Rel and delta < 1.25 (one L1 scale per sequence), ATE (Sim(3)) as a
+percentage of the path length, Acc / Comp of the world points (upstream's median shift-scale normalisation and
+rigid ICP, every fourth pixel per axis, no central crop: the frames are small), agreement with the full cache
+(per-frame mean relative depth difference to the full-cache run, averaged over frames; 0 = identical), and the
+KV-cache bytes actually held at the peak (most slots held at once, all layers, times bytes per slot). The eval
+runner's dataset readers take 518-wide frames from disk; this model was trained at 112x84, hence this driver.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+import jax
+import numpy as np
+from scipy.spatial import cKDTree
+
+from evict3r_jax import budgets, geometry, stream, sweep
+from evict3r_jax.eval import recon_metrics
+from evict3r_jax.eviction import get_policy
+from evict3r_jax.train import data, evaluate
+
+POLICIES = ("evict3r", "evict3r_official", "uniform", "h2o", "random", "window")
+FRACTIONS = (0.5, 0.3, 0.2, 0.1)
+FULL = "none"
+METRICS = ("abs_rel", "delta_1.25", "ate_pct_path", "acc", "comp", "agreement", "peak_cache_bytes")
+
+
+def _stream(step_fn, params, state, images):
+    """Per-frame depth, world points, extrinsic and held slots per layer, stacked on a leading frame axis
+    (then the budget axis, when swept)."""
+    outs = {"depth": [], "world_points": [], "extrinsic": [], "held": []}
+    for frame in images:
+        out, state = step_fn(params, state, jax.device_put(frame))
+        for key in ("depth", "world_points", "extrinsic"):
+            outs[key].append(np.asarray(out[key]))
+        outs["held"].append(np.asarray(out["stats"]["valid_before_eviction"]))
+    return {k: np.stack(v) for k, v in outs.items()}
+
+
+def acc_comp(pred_points, gt_world_points, valid, first_cam_to_world, stride: int = 4) -> dict[str, float]:
+    gt = recon_metrics.points_in_first_camera(np.asarray(gt_world_points, np.float64), first_cam_to_world)
+    pred, gt = recon_metrics.normalise_shift_scale(pred_points, gt, valid)
+    sub = (slice(None), slice(None, None, stride), slice(None, None, stride))
+    pred, gt = recon_metrics.select_valid_point_pairs(pred[sub], gt[sub], valid[sub])
+    icp = recon_metrics.icp_point_to_point(pred, gt)
+    pred = pred @ icp.transformation[:3, :3].T + icp.transformation[:3, 3]
+    return {"acc": float(cKDTree(gt).query(pred)[0].mean()), "comp": float(cKDTree(pred).query(gt)[0].mean())}
+
+
+def method_metrics(run: dict, full_depth: np.ndarray | None, seq, slot_bytes: int) -> dict[str, float]:
+    m = evaluate.sequence_metrics(run["depth"], run["extrinsic"], seq.depths, seq.extrinsics)
+    first = geometry.camera_to_world(seq.extrinsics[0].astype(np.float64))
+    m.update(acc_comp(run["world_points"], seq.world_points, seq.valid, first))
+    if full_depth is not None:
+        rel = np.abs(run["depth"] - full_depth) / np.maximum(np.abs(full_depth), 1e-6)
+        m["agreement"] = float(rel.reshape(len(rel), -1).mean(-1).mean())
+    else:
+        m["agreement"] = 0.0
+    m["peak_cache_bytes"] = int(run["held"].sum(-1).max() * slot_bytes)
+    return m
+
+
+def run_claim(params, cfg, *, n_sequences: int = 8, n_frames: int = 64, size=(112, 84),
+              policies: Sequence[str] = POLICIES, fractions: Sequence[float] = FRACTIONS, first_seed: int = 100,
+              temp: float = 1.5, log=print) -> dict:
+    """Per-sequence and mean metrics per method ("none" and "<policy>@<P>")."""
+    hw = (size[1], size[0])
+    per_method: dict[str, list] = {}
+    full_step = stream.make_step(cfg, policy=FULL)
+    sweep_steps = {p: sweep.make_sweep_step(cfg, p) for p in policies}
+    started = time.time()
+    for i in range(n_sequences):
+        seq = data.held_out_sequence(first_seed + i, n_frames, size, span=1.0)
+        images = np.ascontiguousarray(seq.images)
+        state = stream.init_state(cfg, hw, n_frames, policy=FULL, camera_capacity_frames=n_frames)
+        slot_bytes = budgets.bytes_per_slot(cfg, state.kv.k.dtype, state.eviction.cum.dtype)
+        full = _stream(full_step, params, state, images)
+        per_method.setdefault(FULL, []).append(method_metrics(full, None, seq, slot_bytes))
+        for policy in policies:
+            states = sweep.init_sweep(cfg, hw, policy, [budgets.Budget.fraction(p, n_frames) for p in fractions],
+                                      temps=[temp] * len(fractions), horizon_frames=n_frames,
+                                      camera_capacity_frames=n_frames)
+            slot_bytes = budgets.bytes_per_slot(cfg, states.kv.k.dtype, get_policy(policy).cum_dtype)
+            swept = _stream(sweep_steps[policy], params, states, images)
+            for b, p in enumerate(fractions):
+                run = {k: v[:, b] for k, v in swept.items()}
+                per_method.setdefault(f"{policy}@{p:g}", []).append(method_metrics(run, full["depth"], seq,
+                                                                                   slot_bytes))
+        log(f"sequence {i + 1}/{n_sequences} (seed {first_seed + i}, {seq.path}) done at "
+            f"{time.time() - started:.0f} s")
+    means = {name: {k: float(np.nanmean([r[k] for r in rows])) for k in METRICS}
+             for name, rows in per_method.items()}
+    return {"sequences": n_sequences, "frames": n_frames, "size": list(size), "fractions": list(fractions),
+            "policies": list(policies), "first_seed": first_seed, "mean": means, "per_sequence": per_method,
+            "seconds": time.time() - started}
+
+
+def markdown_table(result: dict) -> str:
+    head = ("| method | P | Abs Rel | δ<1.25 | ATE % path | Acc | Comp | rel. diff. to full cache | "
+            "peak KV bytes |\n|---|---|---|---|---|---|---|---|---|\n")
+    rows = []
+    for name, m in result["mean"].items():
+        policy, _, p = name.partition("@")
+        rows.append(f"| {'full cache' if policy == FULL else policy} | {p or '1'} | {m['abs_rel']:.3f} | "
+                    f"{m['delta_1.25']:.3f} | {m['ate_pct_path']:.1f} | {m['acc']:.3f} | {m['comp']:.3f} | "
+                    f"{m['agreement']:.4f} | {m['peak_cache_bytes'] / 2**20:.2f} MiB |")
+    return head + "\n".join(rows) + "\n"
+
+
+def plot(result: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    full = result["mean"][FULL]
+    for ax, key, label in ((axes[0], "abs_rel", "depth Abs Rel"), (axes[1], "ate_pct_path", "ATE (% of path)")):
+        for policy in result["policies"]:
+            pts = sorted((result["mean"][f"{policy}@{p:g}"]["peak_cache_bytes"] / 2**20,
+                          result["mean"][f"{policy}@{p:g}"][key]) for p in result["fractions"])
+            ax.plot(*zip(*pts), marker="o", label=policy)
+        ax.scatter([full["peak_cache_bytes"] / 2**20], [full[key]], marker="*", s=150, c="k", label="full cache")
+        ax.set_xlabel("peak KV-cache MiB")
+        ax.set_ylabel(label)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"{result['sequences']} held-out generated sequences x {result['frames']} frames")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m evict3r_jax.train.claim", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--params", default=None, help=".npz params of --preset (default: the shipped weights)")
+    p.add_argument("--preset", default="small")
+    p.add_argument("--sequences", type=int, default=8)
+    p.add_argument("--frames", type=int, default=64)
+    p.add_argument("--size", default="112,84")
+    p.add_argument("--policies", default=",".join(POLICIES))
+    p.add_argument("--fractions", default=",".join(f"{f:g}" for f in FRACTIONS))
+    p.add_argument("--out", required=True)
+    args = p.parse_args(argv)
+    from evict3r_jax import config, pretrained
+
+    if args.params is None:
+        cfg, params = pretrained.load_pretrained()
+    else:
+        cfg = config.preset(args.preset)
+        params = pretrained.load_params(args.params, cfg)
+    result = run_claim(params, cfg, n_sequences=args.sequences, n_frames=args.frames,
+                       size=tuple(int(v) for v in args.size.split(",")), policies=args.policies.split(","),
+                       fractions=[float(f) for f in args.fractions.split(",")])
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "claim.json").write_text(json.dumps(result, indent=1))
+    (out / "claim.md").write_text(markdown_table(result))
+    plot(result, out / "claim.png")
+    print(markdown_table(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
