@@ -2,6 +2,7 @@
 
     evict3r-jax run INPUT --out DIR [options]       stream a folder of images, a glob or a video
     evict3r-jax run --example --out DIR             the built-in synthetic room (README's main command)
+    evict3r-jax view OUT [--rrd FILE.rrd]           replay an output folder into a Rerun recording (extra [viewer])
     evict3r-jax convert IN OUT [--preset NAME]      torch checkpoint -> orbax directory
     evict3r-jax benchmark ...                       when evict3r_jax/benchmarks/streaming.py exists (its main(argv))
     evict3r-jax eval ...                            when evict3r_jax/eval/cli.py exists (its main(argv))
@@ -177,7 +178,21 @@ def build_parser() -> argparse.ArgumentParser:
     outputs.add_argument("--max-points", type=_integer, default=4_000_000, help="at most this many points "
                          "in points.ply (default 4,000,000)")
     outputs.add_argument("--glb", action="store_true", help="also write scene.glb with camera frusta (needs trimesh)")
+    outputs.add_argument("--rerun", metavar="FILE.rrd", default=None, help="log every frame as it is produced to "
+                         "a Rerun recording (open it with `rerun FILE.rrd`; needs evict3r-jax[viewer])")
+    outputs.add_argument("--rerun-spawn", action="store_true", help="log every frame to a Rerun viewer started "
+                         "for it (needs evict3r-jax[viewer])")
     _add_logging_options(run)
+
+    view = commands.add_parser("view", help="replay an output folder into a Rerun recording (needs "
+                               "evict3r-jax[viewer])", description="Replay the frames of an output folder "
+                               "(image, depth, confident points, camera, trajectory) into a Rerun .rrd file or a "
+                               "spawned viewer.")
+    view.add_argument("out_dir", metavar="OUT", help="an output folder of `run`")
+    view.add_argument("--rrd", metavar="FILE.rrd", default=None, help="recording to write (default OUT/scene.rrd "
+                      "unless --spawn)")
+    view.add_argument("--spawn", action="store_true", help="start a Rerun viewer and log to it")
+    _add_logging_options(view, quiet=False)
 
     convert = commands.add_parser("convert", help="convert a torch checkpoint into an orbax directory",
                                   description=CONVERT_DESCRIPTION)
@@ -262,20 +277,33 @@ def _cmd_run(args, parser, argv: Sequence[str]) -> int:
     if not args.no_compilation_cache:
         enable_compilation_cache(args.cache_dir)
     progress = not args.quiet and sys.stderr is not None
+    live = None
+    if args.rerun is not None or args.rerun_spawn:
+        from evict3r_jax import viewer
+
+        live = viewer.LiveView(args.rerun, spawn=args.rerun_spawn)
+    try:
+        return _cmd_run_streams(args, parser, argv, runner, progress, live)
+    finally:
+        if live is not None:
+            live.close()
+
+
+def _cmd_run_streams(args, parser, argv: Sequence[str], runner, progress: bool, live) -> int:
     if args.resume is not None:
         if args.example or (args.out is not None and args.out != args.resume):
             parser.error("--resume OUT continues the run in OUT: give no --example, and no other --out")
         explicit = explicit_run_options(argv)
         given = {name: value for name, value in _run_options(args).items() if name in explicit}
         summary = runner.resume_stream(args.resume, input=args.input, progress=progress,
-                                       checkpoint_every=args.checkpoint_every, **given)
+                                       checkpoint_every=args.checkpoint_every, on_frame=live, **given)
         _report(summary)
         return EXIT_OK
     if args.example == (args.input is not None):
         parser.error("give INPUT or --example (one of them)")
     if args.out is None:
         parser.error("the following arguments are required: --out")
-    options = dict(_run_options(args), progress=progress, checkpoint_every=args.checkpoint_every)
+    options = dict(_run_options(args), progress=progress, checkpoint_every=args.checkpoint_every, on_frame=live)
     if args.example:
         summary = runner.run_example(args.out, n_frames=args.example_frames, **options)
     else:
@@ -316,6 +344,17 @@ def _describe_policy(model: dict) -> str:
     if model.get("policy", "none") == "none":
         return "no eviction"
     return f"policy {model['policy']}, budget {model.get('budget')}"
+
+
+def _cmd_view(args) -> int:
+    from evict3r_jax import viewer
+
+    rrd = args.rrd if args.rrd is not None or args.spawn else f"{args.out_dir.rstrip('/')}/scene.rrd"
+    frames = viewer.view_output_dir(args.out_dir, rrd, spawn=args.spawn)
+    where = ", ".join(filter(None, [rrd, "the spawned viewer" if args.spawn else None]))
+    print(f"logged {frames} frames of {args.out_dir} to {where}" + (f" (open it with: rerun {rrd})" if rrd else ""),
+          flush=True)
+    return EXIT_OK
 
 
 def _cmd_convert(args) -> int:
@@ -365,6 +404,8 @@ def _dispatch(args, parser, argv: Sequence[str]) -> int:
         return _cmd_run(args, parser, argv)
     if args.command == "convert":
         return _cmd_convert(args)
+    if args.command == "view":
+        return _cmd_view(args)
     parser.print_help(sys.stderr)
     return EXIT_USAGE
 

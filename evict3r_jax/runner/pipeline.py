@@ -189,9 +189,11 @@ def _frame_name(frame, used: set) -> str:
 
 
 def stream(run: Run, start: StreamStart | None = None, progress: bool = True,
-           checkpoint_every: int | None = None) -> StreamResult:
+           checkpoint_every: int | None = None, on_frame=None) -> StreamResult:
     """Stream the frames from ``start`` (default: frame 0 of a fresh state), writing each as it is produced and,
-    every ``checkpoint_every`` frames, a resume point. Never raises: what stopped it is in the result."""
+    every ``checkpoint_every`` frames, a resume point. Never raises: what stopped it is in the result.
+    on_frame: called as ``on_frame(k, frame, outputs, stats, latency_ms)`` once each frame's outputs are on the
+    host (``viewer.LiveView``, the live view of ``run --rerun``)."""
     import jax
     import jax.numpy as jnp
 
@@ -236,6 +238,8 @@ def stream(run: Run, start: StreamStart | None = None, progress: bool = True,
             last_stats = out.stats_to_host(outputs.pop("stats", {}))
             totals.add(last_stats)
             writer.submit(out.write_frame, run.out_dir, _frame_name(frame, used_names), frame, outputs)
+            if on_frame is not None:
+                on_frame(k, frame, outputs, last_stats, latencies[-1])
             if checkpoint_every and (k + 1) % checkpoint_every == 0:
                 writer.flush()  # a point counts only frames that are on disk
                 resume_lib.save_point(run.out_dir, state, progress_record(run, writer.done, latencies, read_ms,
@@ -315,24 +319,25 @@ def _error_text(error: BaseException) -> str:
 
 def run_stream_to_dir(input: str | os.PathLike, out_dir: str | os.PathLike, *, model: LoadedModel | None = None,
                       progress: bool = True, checkpoint_every: int | None = None, example: dict | None = None,
-                      **options) -> dict:
+                      on_frame=None, **options) -> dict:
     """Stream ``input`` (a folder of images, a glob, an image or a video) into ``out_dir``; returns the summary.
 
     options: the fields of ``RunOptions`` (checkpoint, preset, size, policy, budget, ...).
     model: an already loaded ``LoadedModel`` (e.g. from ``load_model``) instead of options' checkpoint/preset.
     checkpoint_every: save a resume point every this many frames (``resume_stream`` continues from it).
     example: for ``run_example``: what to record about the generated input.
+    on_frame: a per-frame hook, as ``stream``'s (e.g. ``viewer.LiveView("scene.rrd")``).
     See the package docstring for what is written and what happens when the stream stops early.
     """
     if checkpoint_every is not None and (int(checkpoint_every) != checkpoint_every or checkpoint_every < 1):
         raise RunError(f"option --checkpoint-every {checkpoint_every}: must be an integer >= 1")
     run = set_up(input, out_dir, RunOptions(**options), model, example)
-    return finish(run, stream(run, progress=progress, checkpoint_every=checkpoint_every))
+    return finish(run, stream(run, progress=progress, checkpoint_every=checkpoint_every, on_frame=on_frame))
 
 
 def resume_stream(out_dir: str | os.PathLike, *, input: str | os.PathLike | None = None,
                   model: LoadedModel | None = None, progress: bool = True, checkpoint_every: int | None = None,
-                  **given) -> dict:
+                  on_frame=None, **given) -> dict:
     """Continue the run in ``out_dir`` from its last resume point; the result equals an uninterrupted run's.
 
     given: options the caller states (the CLI passes those on its command line); one that decides the results
@@ -361,7 +366,7 @@ def resume_stream(out_dir: str | os.PathLike, *, input: str | os.PathLike | None
     run.summary["resumed"] = {"from_frame": record["frames_done"], "point": str(point)}
     logger.info("resuming at frame %d from %s", record["frames_done"], point)
     every = checkpoint_every if checkpoint_every is not None else record["checkpoint_every"]
-    return finish(run, stream(run, start, progress, every))
+    return finish(run, stream(run, start, progress, every, on_frame))
 
 
 def _refusal(out_dir: Path, differences: list[str]) -> str:
