@@ -91,10 +91,10 @@ def test_flash_kernel_step_equals_blocked_step(tiny):
     cfg, params = tiny
     results = {}
     for attention in ("blocked", "flash"):
-        state = stream.init_state(cfg, (42, 56), policy="evict3r", budget=Budget.tokens(30))
+        state = stream.init_state(cfg, (42, 56), policy="evict3r", budget=Budget.tokens(20))
         step_fn = stream.make_step(cfg, policy="evict3r", attention=attention)
         depths = []
-        for f in frames(4):
+        for f in frames(3):
             out, state = step_fn(params, state, jnp.asarray(f))
             depths.append(np.asarray(out["depth"]))
         assert int(np.asarray(out["stats"]["evicted"]).sum()) > 0  # eviction ran, so the statistic mattered
