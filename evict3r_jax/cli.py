@@ -170,6 +170,13 @@ def build_parser() -> argparse.ArgumentParser:
     cache.add_argument("--camera-capacity-frames", type=_integer, default=None, help="camera-head cache "
                        "capacity in frames (default: --capacity-frames); past it the oldest frame but the first "
                        "is dropped")
+    tracking = run.add_argument_group("point tracking (a model with the track head, e.g. --preset tiny_track)")
+    tracking.add_argument("--track", metavar="grid:N|POINTS.txt", default=None, help="track query points of "
+                          "frame 0: an N x N grid, or a file of 'x y' per line (pixels of the preprocessed "
+                          "frame); writes track/track_vis/track_conf per frame, tracks.npz and tracks.png")
+    tracking.add_argument("--track-mode", default="query", choices=("query", "upstream"), help="query: each "
+                          "frame tracked against the query frame (default); upstream: upstream inference()'s "
+                          "parity mode (tracks never move)")
     outputs = run.add_argument_group("outputs")
     outputs.add_argument("--conf-percentile", type=float, default=None, help="point cloud: keep points whose "
                          "confidence is above this percentile (default 50 unless --conf-threshold is given)")
@@ -332,7 +339,7 @@ def _report(summary: dict):
         f"peak RSS {summary['memory']['peak_rss_bytes'] / 2**20:.0f} MiB" if "memory" in summary else None,
     ])))
     files = [outputs.get(k) for k in ("frames_dir", "depth_dir", "points_ply", "trajectory_tum", "intrinsics_json",
-                                      "glb", "summary") if outputs.get(k)]
+                                      "glb", "tracks_npz", "tracks_png", "summary") if outputs.get(k)]
     lines.append("  wrote " + ", ".join(f"{f}/" if f in ("frames", "depth") else f for f in files)
                  + (f" ({outputs['points']} points)" if "points" in outputs else ""))
     if summary.get("random_weights"):

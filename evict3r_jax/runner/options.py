@@ -53,6 +53,8 @@ class RunOptions:
     temp: float = 1.5
     window: int = 0
     headroom: float = 1.5
+    track: str | None = None        # "grid:N" or a points file (runner.tracking); None: no tracking
+    track_mode: str = "query"       # track_stream mode: "query" or "upstream" (upstream's parity mode)
     # Outputs only.
     conf_percentile: float | None = None
     conf_threshold: float | None = None
@@ -108,6 +110,14 @@ def check_options(options: RunOptions) -> None:
         raise RunError(f"option --conf-threshold {options.conf_threshold}: must be a finite number")
     if options.max_points is not None and options.max_points < 1:
         raise RunError(f"option --max-points {options.max_points}: must be >= 1")
+    if options.track is not None or options.track_mode != "query":
+        from evict3r_jax.runner import tracking
+
+        if options.track_mode not in tracking.TRACK_MODES:
+            raise RunError(f"option --track-mode {options.track_mode}: choose one of "
+                           f"{', '.join(tracking.TRACK_MODES)}")
+        if options.track is not None:
+            tracking.parse_spec(options.track)
     if options.glb and importlib.util.find_spec("trimesh") is None:
         raise RunError("option --glb needs the optional package trimesh (pip install trimesh)")
 

@@ -102,6 +102,10 @@ def write_frame(out_dir: Path, name: str, frame, outputs: dict) -> FrameRecord:
     start = time.perf_counter()
     npz = out_dir / FRAMES_DIR / f"{name}.npz"
     eio.write_frame_npz(npz, **{key: outputs[key] for key in eio.FRAME_NPZ_KEYS}, image=frame.image)
+    if "track" in outputs:  # run --track
+        from evict3r_jax.runner import tracking
+
+        tracking.add_to_frame_npz(npz, outputs)
     eio.write_depth_preview(out_dir / DEPTH_DIR / f"{name}.png", outputs["depth"])
     return FrameRecord(frame.index, frame.source_index, name, npz,
                        np.asarray(outputs["extrinsic"], np.float64), np.asarray(outputs["intrinsic"], np.float64),

@@ -37,14 +37,17 @@ logger = logging.getLogger("evict3r_jax.runner")
 _STEP_FUNCTIONS: dict = {}
 
 
-def jitted_step(cfg: config_lib.ModelConfig, camera_mode: str = "upstream", policy: str = "none"):
-    """``stream.make_step(cfg, policy=..., camera_mode=...)``, memoised per process: a second run of the same
-    config and image size (a notebook, the tests) reuses the compiled program instead of compiling it again."""
+def jitted_step(cfg: config_lib.ModelConfig, camera_mode: str = "upstream", policy: str = "none",
+                collect: tuple[int, ...] | None = None):
+    """``stream.make_step(cfg, policy=..., camera_mode=..., collect=...)``, memoised per process: a second run of
+    the same config and image size (a notebook, the tests) reuses the compiled program instead of compiling it
+    again. ``collect``: also return the collected layers (``out["layers"]``, what the tracker reads)."""
     from evict3r_jax import stream as stream_lib
 
-    key = (cfg, camera_mode, policy, stream_lib.make_step)  # a replaced make_step (tests) gets its own entry
+    key = (cfg, camera_mode, policy, stream_lib.make_step, collect)  # a replaced make_step gets its own entry
     if key not in _STEP_FUNCTIONS:
-        _STEP_FUNCTIONS[key] = stream_lib.make_step(cfg, policy=policy, camera_mode=camera_mode)
+        kwargs = {} if collect is None else {"collect": collect}
+        _STEP_FUNCTIONS[key] = stream_lib.make_step(cfg, policy=policy, camera_mode=camera_mode, **kwargs)
     return _STEP_FUNCTIONS[key]
 
 
@@ -60,6 +63,7 @@ class Run:
     summary: dict                  # summary.json as it stands
     started_at: float
     example: dict | None = None    # run_example's record of the generated input
+    track_points: Any = None       # [Q, 2] query points of frame 0 (run --track), else None
 
     def identity(self) -> dict:
         """What a resumed run must share with this one besides its options: the input's files and the model."""
@@ -100,11 +104,18 @@ def set_up(input: str | os.PathLike, out_dir: str | os.PathLike, options: RunOpt
     if out_dir.exists() and not out_dir.is_dir():
         raise RunError(f"option --out: {out_dir} exists and is not a directory")
     opened = open_input(input, options)
-    cfg = model.cfg if model is not None else resolve_config(options.checkpoint, options.preset)[0]
+    cfg, cfg_name = ((model.cfg, model.config_name) if model is not None
+                     else resolve_config(options.checkpoint, options.preset))
+    track_points = None
+    if options.track is not None:
+        from evict3r_jax.runner import tracking
+
+        tracking.check_model(cfg, cfg_name)
+        track_points = tracking.query_points(options.track, opened.image_size)
     plan, abstract_state = plan_cache(opened, options, cfg)
     loaded = model if model is not None else load_model(options.checkpoint, options.preset, options.cache_dir,
                                                         options.seed)
-    run = Run(out_dir, opened, plan, abstract_state, loaded, {}, started_at, example)
+    run = Run(out_dir, opened, plan, abstract_state, loaded, {}, started_at, example, track_points)
     if expect is not None:
         _refuse_other_identity(out_dir, expect, run.identity())
     (out_dir / out.FRAMES_DIR).mkdir(parents=True, exist_ok=True)
@@ -156,10 +167,17 @@ def start_summary(run: Run) -> dict:
             "capacity_tokens_per_layer": int(run.abstract_state.kv.valid.shape[-1]),
             "bytes": cache_bytes_by_part(run.abstract_state),
         },
+        **({"track": _track_summary(o, run.track_points)} if run.track_points is not None else {}),
         "device": {"platform": device.platform, "name": str(device), "kind": getattr(device, "device_kind", None)},
         "versions": {"python": platform.python_version(), "jax": jax.__version__, "numpy": np.__version__},
         "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(run.started_at)),
     }
+
+
+def _track_summary(options: RunOptions, points) -> dict:
+    from evict3r_jax.runner import tracking
+
+    return tracking.summary_entry(options.track, options.track_mode, points)
 
 
 def _device_params(loaded: LoadedModel, dtype: str, device):
@@ -212,7 +230,15 @@ def stream(run: Run, start: StreamStart | None = None, progress: bool = True,
         state = start.state if start.state is not None else plan.make_state()
         run.summary["cache"]["bytes"] = cache_bytes_by_part(state)
         run.summary["cache"]["camera_capacity_frames"] = int(state.camera.valid.shape[-1]) // cfg.camera_iterations
-        step_fn = jitted_step(cfg, o.camera_mode, plan.policy)
+        tracker = None
+        if run.track_points is not None:
+            from evict3r_jax.runner import tracking
+
+            if first != 0:
+                raise RunError("option --track: a tracked run cannot continue from a resume point")
+            tracker = tracking.Tracker.start(params, cfg, run.opened.image_size, run.track_points, o.track_mode)
+        step_fn = jitted_step(cfg, o.camera_mode, plan.policy,  # collect only when tracking (tests patch this)
+                              **({"collect": cfg.collected_layers} if tracker is not None else {}))
         frames = eio.iter_frames(run.opened.source, mode=o.mode, target=o.size, stride=o.stride,
                                  max_frames=o.max_frames, start=first)
         for k in itertools.count(first):
@@ -233,6 +259,8 @@ def stream(run: Run, start: StreamStart | None = None, progress: bool = True,
                 logger.info("compiled the step in %.1f s", compile_s)
             step_start = time.perf_counter()
             outputs, state = step_fn(params, state, pixels)
+            if tracker is not None:  # the tracker reads only the step's collected layers
+                outputs.update(tracker(outputs.pop("layers"), k == 0))
             outputs = jax.device_get(outputs)
             latencies.append((time.perf_counter() - step_start) * 1e3)
             last_stats = out.stats_to_host(outputs.pop("stats", {}))
@@ -301,6 +329,15 @@ def finish(run: Run, result: StreamResult) -> dict:
     o = run.plan.options
     out.write_finals(run.out_dir, done, summary, run.opened.image_size, conf_percentile, conf_threshold,
                      o.max_points, o.glb)
+    if run.track_points is not None and done:
+        from evict3r_jax.runner import tracking
+
+        try:
+            summary["outputs"].update(tracking.write_tracks(run.out_dir, done, run.track_points))
+        except Exception as failure:  # noqa: BLE001 - as the other finals: reported, never losing the rest
+            logger.error("could not write %s: %s", tracking.TRACKS_NPZ, failure)
+            summary.setdefault("output_errors", []).append(f"{tracking.TRACKS_NPZ}: {type(failure).__name__}: "
+                                                           f"{failure}")
     out.finish_summary(summary, done, result.latencies, result.read_ms, result.totals, result.compile_s,
                        jax.devices()[0], run.started_at, run.out_dir)
     eio.write_json(run.out_dir / out.SUMMARY_JSON, summary)
@@ -331,6 +368,9 @@ def run_stream_to_dir(input: str | os.PathLike, out_dir: str | os.PathLike, *, m
     """
     if checkpoint_every is not None and (int(checkpoint_every) != checkpoint_every or checkpoint_every < 1):
         raise RunError(f"option --checkpoint-every {checkpoint_every}: must be an integer >= 1")
+    if checkpoint_every is not None and options.get("track") is not None:
+        raise RunError("option --track: resume points do not hold the tracker's state yet; leave out "
+                       "--checkpoint-every to track")
     run = set_up(input, out_dir, RunOptions(**options), model, example)
     return finish(run, stream(run, progress=progress, checkpoint_every=checkpoint_every, on_frame=on_frame))
 
