@@ -240,6 +240,21 @@ def jax_components(params: dict, cfg: ModelConfig, frame, state: cache.StreamSta
         ("depth head", dense_head("exp"), (params["depth_head"], layer_out)),
         ("point head", dense_head("inv_log"), (params["point_head"], layer_out)),
     ]
+    if "track_head" in params:  # the tracker as the tool runs it: query mode, an 8 x 8 grid of frame-0 points
+        from evict3r_jax import track_stream
+
+        track_layers = layer_out[:, 0]
+        pts, add, drop = track_stream.queries(64, track_stream.grid_points((h, w), 8))
+        track_state = track_stream.init_state(cfg, (h, w), 64)
+        track_step = track_stream.make_step(cfg, (h, w), collect=collect)
+        _, track_state = track_step(params, track_state, track_layers, pts, add, drop)  # slots filled
+        comps += [
+            ("track feature extractor", lambda p, x: track_stream.frame_features(p, cfg, x, collect, (h, w)),
+             (params, track_layers)),
+            ("track step (64 points, query mode)",
+             lambda p, st, x: track_stream.step(p, st, x, pts, jnp.zeros_like(add), drop, cfg=cfg, image_hw=(h, w),
+                                                collect=collect)[0], (params, track_state, track_layers)),
+        ]
     return comps
 
 
