@@ -233,6 +233,8 @@ def restore_or_init(opts: TrainOptions, cfg, optimizer, manager):
         return params, opt_state, 0
     abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, {"params": params, "opt_state": opt_state})
     restored = manager.restore(latest, args=ocp.args.StandardRestore(abstract))
+    # Through host memory, so the arrays look like fresh ones (uncommitted) and the compiled step is reused.
+    restored = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)), restored)
     logger.info("resumed %s at step %d", opts.out, latest)
     return restored["params"], restored["opt_state"], latest
 
