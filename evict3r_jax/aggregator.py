@@ -56,6 +56,24 @@ def embed_frames(p: dict, cfg: ModelConfig, images: Float[Array, "n h w 3"],
     return jnp.concatenate([special, patches], axis=1)
 
 
+def frame_block(p: dict, cfg: ModelConfig, x: Float[Array, "b s p d"], pos: Int[Array, "p 2"]):
+    """One frame block: attention within each frame."""
+    b, s, n, d = x.shape
+    x, _ = layers.block(p, x.reshape(b * s, n, d), num_heads=cfg.num_heads, eps=1e-5, core=layers.plain_core(),
+                        pos=pos, rope_base=cfg.rope_freq)
+    return x.reshape(b, s, n, d)
+
+
+def global_block(p: dict, cfg: ModelConfig, x: Float[Array, "b s p d"], pos: Int[Array, "p 2"],
+                 global_attention: GlobalAttention, layer, state):
+    """One global block: attention across frames as ``global_attention`` provides it. Returns (x, state)."""
+    b, s, n, d = x.shape
+    core = lambda q, k, v: global_attention(q, k, v, layer, state)
+    x, state = layers.block(p, x.reshape(b, s * n, d), num_heads=cfg.num_heads, eps=1e-5, core=core,
+                            pos=jnp.tile(pos, (s, 1)), rope_base=cfg.rope_freq)
+    return x.reshape(b, s, n, d), state
+
+
 def run_blocks(p: dict, cfg: ModelConfig, tokens: Float[Array, "b s p d"], pos: Int[Array, "p 2"],
                global_attention: GlobalAttention, state, collect: Sequence[int]):
     """All frame/global block pairs. Returns (outputs [len(collect), b, s, p, 2d], final state).
@@ -69,20 +87,14 @@ def run_blocks(p: dict, cfg: ModelConfig, tokens: Float[Array, "b s p d"], pos: 
     for i, layer in enumerate(collect):
         slot_of_layer[layer] = i
     out = jnp.zeros((len(collect) + 1, b, s, n, 2 * d), tokens.dtype)
-    heads = cfg.num_heads
 
     def body(carry, xs):
         x, state, out = carry
         frame_p, global_p, layer = xs
         with jax.named_scope("frame_block"):
-            x, _ = layers.block(frame_p, x.reshape(b * s, n, d), num_heads=heads, eps=1e-5,
-                                core=layers.plain_core(), pos=pos, rope_base=cfg.rope_freq)
-            frame_out = x.reshape(b, s, n, d)
+            frame_out = frame_block(frame_p, cfg, x, pos)
         with jax.named_scope("global_block"):
-            core = lambda q, k, v: global_attention(q, k, v, layer, state)
-            x, state = layers.block(global_p, frame_out.reshape(b, s * n, d), num_heads=heads, eps=1e-5,
-                                    core=core, pos=jnp.tile(pos, (s, 1)), rope_base=cfg.rope_freq)
-            x = x.reshape(b, s, n, d)
+            x, state = global_block(global_p, cfg, frame_out, pos, global_attention, layer, state)
         out = out.at[jnp.asarray(slot_of_layer)[layer]].set(jnp.concatenate([frame_out, x], axis=-1))
         return (x, state, out), None
 

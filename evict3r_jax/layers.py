@@ -143,13 +143,17 @@ def attend(q, k, v, allowed=None) -> Float[Array, "... h m d"]:
     than dot_product_attention's XLA lowering (22 vs 57 ms for 6 heads x 1041 tokens on one core).
     """
     if allowed is None and jax.default_backend() == "gpu" and q.ndim >= 3:
-        swap = lambda x: jnp.swapaxes(x, -3, -2)  # [..., h, n, d] -> [..., n, h, d]
-        lead = q.shape[:-3]
-        flat = lambda x: swap(x).reshape(-1, *swap(x).shape[-3:])
-        o = jax.nn.dot_product_attention(flat(q), flat(k), flat(v).astype(q.dtype))
-        return swap(o.reshape(*lead, *o.shape[-3:]))
+        return fused_attention(q, k, v)
     w = attention_weights(q, k, allowed).astype(v.dtype)
     return jnp.einsum("...mc,...cd->...md", w, v)
+
+
+def fused_attention(q: Float[Array, "... h m d"], k: Float[Array, "... h c d"],
+                    v: Float[Array, "... h c d"]) -> Float[Array, "... h m d"]:
+    """Unmasked softmax attention through ``jax.nn.dot_product_attention`` (its [batch, n, heads, d] layout)."""
+    to_bnhd = lambda x: jnp.swapaxes(x.reshape(-1, *x.shape[-3:]), 1, 2)  # noqa: E731
+    o = jax.nn.dot_product_attention(to_bnhd(q), to_bnhd(k), to_bnhd(v).astype(q.dtype))
+    return jnp.swapaxes(o, 1, 2).reshape(*q.shape[:-1], v.shape[-1])
 
 
 # An attention core maps (q, k, v) of one block to (output [..., h, n, d], auxiliary result).

@@ -117,3 +117,12 @@ def test_quaternion_conversions_every_branch():
     assert goldens.rel_err(geometry.quat_to_mat(OPS["rot/quat"]), OPS["rot/mat"]) < TOL
     assert goldens.rel_err(geometry.mat_to_quat(OPS["rot/mat"]), OPS["rot/quat_from_mat"]) < TOL
     assert goldens.rel_err(geometry.mat_to_quat(jnp.asarray(OPS["rot/mat"])), OPS["rot/quat_from_mat"]) < TOL
+
+
+def test_fused_attention_equals_attend():
+    """The GPU path of unmasked attention (jax.nn.dot_product_attention, run here on CPU) equals the einsum form."""
+    rng = np.random.default_rng(0)
+    for shape in [(2, 3, 4, 37, 16), (4, 37, 16)]:
+        q, k, v = (jnp.asarray(rng.normal(size=shape).astype(np.float32)) for _ in range(3))
+        np.testing.assert_allclose(np.asarray(layers.fused_attention(q, k, v)), np.asarray(layers.attend(q, k, v)),
+                                   atol=1e-5)

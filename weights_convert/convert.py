@@ -115,10 +115,13 @@ def plan(shapes: Mapping[str, tuple[int, ...]], target: dict) -> tuple[Conversio
     return report, placements
 
 
-def convert_state_dict(state_dict: Mapping[str, object], cfg: ModelConfig, target: dict | None = None):
+def convert_state_dict(state_dict: Mapping[str, object], cfg: ModelConfig, target: dict | None = None, *,
+                       release_mapped_pages: bool = False):
     """torch state dict (tensors or arrays) -> (params as a nested dict of float32 numpy arrays, report).
 
-    Raises ``ConversionError`` listing every unmapped key, unfilled leaf and shape mismatch.
+    Raises ``ConversionError`` listing every unmapped key, unfilled leaf and shape mismatch. With
+    ``release_mapped_pages`` (a dict from ``load_torch_state_dict``, memory-mapped), each converted tensor's pages
+    of the file are given back as it goes (``release_source_pages``).
     """
     from evict3r_jax.model import abstract_params
 
@@ -130,7 +133,9 @@ def convert_state_dict(state_dict: Mapping[str, object], cfg: ModelConfig, targe
     leaves = _flat_leaves(target)
     # np.empty: pages are touched only when a tensor is written, and every slot is written (plan checked it).
     out = {p: np.empty(leaf.shape, np.float32) for p, leaf in leaves.items()}
-    file_maps = file_backed_mappings()
+    # Only for a dict this code memory-mapped itself (load_torch_state_dict): pages a caller modified in a private
+    # mapping would otherwise be dropped back to the file's contents.
+    file_maps = file_backed_mappings() if release_mapped_pages else []
     for key, path, layer, layout in placements:
         source = state_dict[key]
         value = rules.to_jax_layout(_to_numpy(source), layout)
@@ -138,7 +143,6 @@ def convert_state_dict(state_dict: Mapping[str, object], cfg: ModelConfig, targe
             out[path][...] = value
         else:
             out[path][layer] = value
-        del value
         release_source_pages(source, file_maps)
     log.info("converted: %s", report.summary().splitlines()[0])
     return _unflatten(out), report

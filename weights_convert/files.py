@@ -107,7 +107,7 @@ def convert_torch_file(path: str | os.PathLike, cfg: config_lib.ModelConfig, lis
     path = Path(path)
     state_dict = read_torch_file(path)
     try:
-        return convert_state_dict(state_dict, cfg)
+        return convert_state_dict(state_dict, cfg, release_mapped_pages=True)  # read_torch_file mapped it
     except ConversionError as error:
         shapes = {key: tuple(value.shape) for key, value in state_dict.items()}
         report = plan(shapes, model.abstract_params(cfg))[0]

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evict3r_jax import aggregator, cache, eviction, layers, stream
+from evict3r_jax import aggregator, cache, eviction, stream
 from evict3r_jax.budgets import Budget
 from evict3r_jax.config import ModelConfig
 from evict3r_jax.heads import camera, dpt
@@ -121,8 +121,7 @@ def isolated_ms(op: HeavyOp, repeats: int) -> float:
 # The JAX components of one step
 # ------------------------------------------------------------------------------------------------------------------
 
-def filled_state(cfg: ModelConfig, hw: tuple[int, int], cached_frames: int, *, policy: str = "none",
-                 seed: int = 0) -> cache.StreamState:
+def filled_state(cfg: ModelConfig, hw: tuple[int, int], cached_frames: int, *, seed: int = 0) -> cache.StreamState:
     """A state whose KV and camera caches hold ``cached_frames`` frames of random keys/values (cost does not
     depend on the values), with capacity for one more frame, as the stream's step ``cached_frames`` sees it."""
     n = cfg.tokens_per_frame(*hw)
@@ -146,46 +145,35 @@ def filled_state(cfg: ModelConfig, hw: tuple[int, int], cached_frames: int, *, p
                             valid=cam_slot < cam_used,
                             frame_id=jnp.where(cam_slot < cam_used, cam_slot // cfg.camera_iterations, -1),
                             iteration=jnp.where(cam_slot < cam_used, cam_slot % cfg.camera_iterations, -1))
-    if policy != "none":
-        pol = eviction.get_policy(policy)
-        ev = dataclasses.replace(state.eviction, cum=jnp.zeros(kv.valid.shape, pol.cum_dtype))
-    else:
-        ev = state.eviction
-    return cache.StreamState(kv=kv, camera=cam, eviction=ev, step=jnp.int32(cached_frames))
+    return cache.StreamState(kv=kv, camera=cam, eviction=state.eviction, step=jnp.int32(cached_frames))
 
 
 def jax_components(params: dict, cfg: ModelConfig, frame, state: cache.StreamState,
                    key_block: int = stream.DEFAULT_KEY_BLOCK) -> list[tuple[str, Callable, tuple]]:
-    """(name, jitted function, arguments) for each component of the step, on that step's real inputs."""
+    """(name, function, arguments) for each component of the step, on that step's real inputs (the caller jits)."""
     h, w, _ = frame.shape
     pa = params["aggregator"]
     pos = aggregator.token_positions(cfg, h, w)
     t = state.step
-    tokens = aggregator.embed_frames(pa, cfg, frame[None], (t == 0)[None])                 # [1, p, d]
-    n = tokens.shape[1]
+    tokens = aggregator.embed_frames(pa, cfg, frame[None], (t == 0)[None])[None]           # [1, 1, p, d]
+    n = tokens.shape[2]
     heads = cfg.num_heads
 
     def embed(pa, frame):
         return aggregator.embed_frames(pa, cfg, frame[None], jnp.zeros((1,), bool))
 
     def frame_blocks(blocks, x):
-        def body(x, bp):
-            return layers.block(bp, x, num_heads=heads, eps=1e-5, core=layers.plain_core(), pos=pos,
-                                rope_base=cfg.rope_freq)[0], None
-        return jax.lax.scan(body, x, blocks)[0]
+        return jax.lax.scan(lambda x, bp: (aggregator.frame_block(bp, cfg, x, pos), None), x, blocks)[0]
 
     def global_blocks(with_stats):
         def run(blocks, x, kv):
-            core_fn = cache.global_attention_over_cache(t, key_block, with_stats)
-            stats0 = jnp.zeros(kv.valid.shape, jnp.float32)
+            attention = cache.global_attention_over_cache(t, key_block, with_stats)
 
             def body(carry, xs):
                 x, st = carry
                 bp, layer = xs
-                x, st = layers.block(bp, x, num_heads=heads, eps=1e-5,
-                                     core=lambda q, k, v: core_fn(q, k, v, layer, st), pos=pos,
-                                     rope_base=cfg.rope_freq)
-                return (x, st), None
+                return aggregator.global_block(bp, cfg, x, pos, attention, layer, st), None
+            stats0 = jnp.zeros(kv.valid.shape, jnp.float32)
             (x, st), _ = jax.lax.scan(body, (x, (kv, stats0)), (blocks, jnp.arange(cfg.depth)))
             return x, st[1]
         return run
@@ -198,10 +186,12 @@ def jax_components(params: dict, cfg: ModelConfig, frame, state: cache.StreamSta
     kv_after = dataclasses.replace(kv_after, valid=kv_after.valid.at[:, n_cached:n_cached + n].set(True))
     capacity = kv_after.valid.shape[1]
 
+    attention_fn = cache.cache_attention_fn()  # the kernel the step uses on this backend
+
     def attention_core(with_stats):
         def run(q, k, v, valid):
             def body(_, xs):
-                return None, layers.blocked_attention(*xs, cache.attention_block(capacity, key_block), with_stats)
+                return None, attention_fn(*xs, cache.attention_block(capacity, key_block), with_stats)
             return jax.lax.scan(body, None, (q, k, v, valid))[1]
         return run
 
