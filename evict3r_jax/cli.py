@@ -1,7 +1,8 @@
 """The ``evict3r-jax`` command line: argument parsing and error reporting only (the jobs live in runner/).
 
     evict3r-jax run INPUT --out DIR [options]       stream a folder of images, a glob or a video
-    evict3r-jax run --example --out DIR             the built-in synthetic room (README's main command)
+    evict3r-jax run --example --out DIR             the built-in synthetic room (README's main command), scored
+                                                    against its ground truth, with the shipped trained weights
     evict3r-jax view OUT [--rrd FILE.rrd]           replay an output folder into a Rerun recording (extra [viewer])
     evict3r-jax convert IN OUT [--preset NAME]      torch checkpoint -> orbax directory
     evict3r-jax benchmark ...                       when evict3r_jax/benchmarks/streaming.py exists (its main(argv))
@@ -103,8 +104,13 @@ def _integer(text: str) -> int:
 
 
 # Shown by `run --help`; tests/test_documented_commands.py runs every line at tiny size.
-RUN_EXAMPLES = """examples:
-  evict3r-jax run --example --out out/example                     # built-in synthetic room, random weights
+RUN_EXAMPLES = """weights: without --checkpoint a run loads the shipped weights (preset small, 112x84), trained on
+  generated scenes only (not the released checkpoint): meaningful on scenes like the example, not on real video.
+  --random-weights, or a --preset other than small, runs RANDOM weights (seeded by --seed) and warns loudly.
+
+examples:
+  evict3r-jax run --example --out out/example                     # built-in synthetic room, shipped weights
+  evict3r-jax run --example --out out/random --random-weights     # the same with random weights (a baseline)
   evict3r-jax run frames/ --out out/scene --budget 0.3            # a budget alone evicts with evict3r
   evict3r-jax run video.mp4 --out out/video --max-frames 300   # the full cache holds at most 300 frames
   evict3r-jax run frames/ --out out/long --budget 0.3 --checkpoint-every 2   # save the state every 2 frames
@@ -126,7 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("input", nargs="?", help="a folder of images (natural order), a glob pattern, an image or a "
                      "video file")
     run.add_argument("--example", action="store_true", help="write the built-in synthetic room sequence (with its "
-                     "ground truth) into OUT/input and run on it")
+                     "ground truth) into OUT/input, run on it and score the run against the ground truth (depth "
+                     "Abs Rel, delta<1.25, ATE; in the report and summary.json)")
     run.add_argument("--example-frames", type=_integer, default=16, help="frames of --example (default 16)")
     run.add_argument("--out", "-o", help="output folder (required unless --resume)")
     run.add_argument("--checkpoint-every", type=_integer, default=None, metavar="K", help="save the whole stream "
@@ -135,9 +142,14 @@ def build_parser() -> argparse.ArgumentParser:
                      "saved state: the same input and options (leave them out, or give the saved values)")
     model = run.add_argument_group("model")
     model.add_argument("--checkpoint", help="an orbax directory made by `convert`, or a torch .pth/.safetensors "
-                       "file (converted on the fly and cached); without one the model has RANDOM weights")
-    model.add_argument("--preset", help="architecture (streamvggt_1b, tiny, tiny_dino, mid; default: the "
-                       "checkpoint's; streamvggt_1b for a torch file; tiny without a checkpoint)")
+                       "file (converted on the fly and cached); without one the shipped weights (preset small, "
+                       "trained on generated scenes only, not the released checkpoint)")
+    model.add_argument("--preset", help="architecture (streamvggt_1b, small, tiny, tiny_dino, tiny_track, mid; "
+                       "default: the checkpoint's; streamvggt_1b for a torch file; small, the shipped weights, "
+                       "without a checkpoint). Without a checkpoint any preset but small has RANDOM weights")
+    model.add_argument("--random-weights", action="store_true", help="RANDOM weights of --preset (default tiny), "
+                       "seeded by --seed, instead of the shipped ones: results mean nothing (a baseline, the "
+                       "plumbing); not with --checkpoint")
     model.add_argument("--cache-dir", default=None, help="where converted torch checkpoints and compiled XLA "
                        "programs are cached (default ~/.cache/evict3r-jax)")
     model.add_argument("--no-compilation-cache", action="store_true", help="do not keep compiled programs in "
@@ -147,12 +159,14 @@ def build_parser() -> argparse.ArgumentParser:
     model.add_argument("--camera-mode", default="upstream", choices=("upstream", "per_iteration"),
                        help="camera-head cache: upstream inference() (default) or one cache per refinement "
                        "iteration (equals the clip forward)")
-    model.add_argument("--seed", type=_integer, default=0, help="seed of the random weights (no checkpoint)")
+    model.add_argument("--seed", type=_integer, default=0, help="seed of the random weights (--random-weights, "
+                       "or a preset without shipped weights)")
     frames = run.add_argument_group("frames")
     frames.add_argument("--mode", default="crop", choices=("crop", "pad"), help="preprocessing as upstream "
                         "(default crop)")
-    frames.add_argument("--size", type=_integer, default=518, help="model input width (crop) or side (pad), "
-                        "a multiple of 14 (default 518)")
+    frames.add_argument("--size", type=_integer, default=None, help="model input width (crop) or side (pad), "
+                        "a multiple of 14 (default 518; for --example with the shipped weights 112, the 112x84 "
+                        "they were trained on)")
     frames.add_argument("--stride", type=_integer, default=1, help="keep every N-th frame (default 1)")
     frames.add_argument("--max-frames", type=_integer, default=None, help="stop after N frames")
     cache = run.add_argument_group("cache")
@@ -311,6 +325,11 @@ def _cmd_run_streams(args, parser, argv: Sequence[str], runner, progress: bool, 
     if args.out is None:
         parser.error("the following arguments are required: --out")
     options = dict(_run_options(args), progress=progress, checkpoint_every=args.checkpoint_every, on_frame=live)
+    if options["size"] is None:  # run_example picks the example's size; any other input: upstream's 518
+        if args.example:
+            del options["size"]
+        else:
+            options["size"] = runner.eio.DEFAULT_TARGET_SIZE
     if args.example:
         summary = runner.run_example(args.out, n_frames=args.example_frames, **options)
     else:
@@ -342,9 +361,27 @@ def _report(summary: dict):
                                       "glb", "tracks_npz", "tracks_png", "summary") if outputs.get(k)]
     lines.append("  wrote " + ", ".join(f"{f}/" if f in ("frames", "depth") else f for f in files)
                  + (f" ({outputs['points']} points)" if "points" in outputs else ""))
+    metrics = summary.get("example_metrics")
+    if metrics:
+        frames = metrics["frames"]
+        lines.append(f"  example vs ground truth ({frames} frame{'s' if frames != 1 else ''}): " + ", ".join([
+            f"depth Abs Rel {_number(metrics['abs_rel'], '.3f')}",
+            f"delta<1.25 {_number(metrics['delta_1.25'], '.1%')}",
+            f"ATE {_number(metrics['ate'], '.3f', ' m')}"
+            + (f" ({metrics['ate_pct_path']:.1f}% of the {metrics['path_length']:.2f} m path)"
+               if metrics.get("ate_pct_path") is not None else ""),
+        ]))
+    if summary.get("pretrained"):
+        lines.append(f"  note: shipped weights {summary['pretrained']}, trained on generated scenes only (not the "
+                     "released checkpoint)")
     if summary.get("random_weights"):
-        lines.append("  WARNING: RANDOM WEIGHTS (no --checkpoint): these results mean nothing")
+        why = summary.get("model", {}).get("random_reason")
+        lines.append(f"  WARNING: RANDOM WEIGHTS{f' ({why})' if why else ''}: these results mean nothing")
     print("\n".join(lines), flush=True)
+
+
+def _number(value, spec: str, unit: str = "") -> str:
+    return "n/a" if value is None else format(value, spec) + unit
 
 
 def _describe_policy(model: dict) -> str:

@@ -1,8 +1,9 @@
 """The evict3r-jax command line: every output of a run read back and checked, each bad input refused with exit 2
 and a message naming the culprit, an interrupted run keeping what it finished, and the convert round trip.
 
-Runs are in-process (``cli.main(argv)``) on the tiny preset at 112x84 with 6 frames: the runner memoises the
-jitted step, so only the first run compiles.
+Runs are in-process (``cli.main(argv)``) with the shipped weights (preset small, what a run without --checkpoint
+loads) at 112x84 with 6 frames: the runner memoises the jitted step, so only the first run compiles; the
+random-weights runs use the same preset and size, so they reuse it.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import goldens
 from evict3r_jax import cli, example, runner
 from evict3r_jax import io as eio
 
-SIZE = 112                 # --size: the example is then 112x84 (4:3, multiples of 14)
+SIZE = 112                 # --size: the example is then 112x84 (4:3, multiples of 14), the shipped weights' size
 N = 6                      # example frames
 FAST = ["--size", str(SIZE), "--no-compilation-cache"]
 HAVE_TRIMESH = importlib.util.find_spec("trimesh") is not None
@@ -34,12 +35,17 @@ def run_cli(capsys, *argv) -> tuple[int, str, str]:
     return code, captured.out, captured.err
 
 
+NOT_RELEASED = "trained on generated scenes only (not the released checkpoint)"
+
+
 @pytest.fixture(scope="module")
 def example_run(tmp_path_factory):
-    """One example run shared by the read-back tests."""
+    """One example run shared by the read-back tests: README's main command (no --size: the shipped weights
+    render the example at their 112x84)."""
     out = tmp_path_factory.mktemp("example_run")
     glb = ["--glb"] if HAVE_TRIMESH else []   # trimesh is optional
-    code = cli.main(["run", "--example", "--example-frames", str(N), "--out", str(out), *glb, "--quiet", *FAST])
+    code = cli.main(["run", "--example", "--example-frames", str(N), "--out", str(out), *glb, "--quiet",
+                     "--no-compilation-cache"])
     assert code == 0
     return out
 
@@ -75,7 +81,7 @@ def test_example_writes_every_frame_file(example_run):
                           "world_points_conf": (84, 112), "pose_enc": (9,), "extrinsic": (3, 4),
                           "intrinsic": (3, 3), "image": (84, 112, 3)}, name
         assert data["image"].dtype == np.uint8
-        # Not the intrinsics: random weights can predict a field of view of 0 (upstream's relu), so focal = inf.
+        # Not the intrinsics: a model can predict a field of view of 0 (upstream's relu), so focal = inf.
         assert all(np.isfinite(v).all() for k, v in data.items() if k not in ("image", "intrinsic")), name
         with Image.open(example_run / "depth" / f"{name}.png") as preview:
             assert preview.size == (112, 84) and preview.mode == "RGB"
@@ -97,8 +103,8 @@ def test_example_point_cloud_trajectory_intrinsics(example_run):
     points, colors = eio.read_ply(example_run / "points.ply")
     assert len(points) > 0 and points.shape[1] == 3 and colors.dtype == np.uint8
     assert np.isfinite(points).all()
-    # Default filter: the more confident half of all points.
-    assert len(points) <= N * 84 * 112 // 2 + N
+    # Default filter: the more confident half of all points (conf >= the median: a few more where values tie).
+    assert len(points) <= N * 84 * 112 // 2 * 1.01
 
     stamps, cam_to_world = eio.read_tum(example_run / "trajectory_tum.txt")
     assert len(stamps) == N and np.array_equal(stamps, np.arange(N))
@@ -127,10 +133,14 @@ def test_example_summary(example_run):
     summary = eio.read_json(example_run / "summary.json")
     assert summary["completed"] is True and summary["stopped_at"] is None and summary["error"] is None
     assert summary["frames"] == N and summary["frames_expected"] == N
-    assert summary["random_weights"] is True and summary["model"]["random_weights"] is True
-    assert any("RANDOM WEIGHTS" in w for w in summary["warnings"])
-    assert summary["model"]["config_name"] == "tiny" and summary["model"]["config"]["embed_dim"] == 32
+    # The shipped weights, said plainly (a note, not the random-weights warning).
+    assert summary["random_weights"] is False and summary["model"]["random_weights"] is False
+    assert summary["pretrained"] == summary["model"]["pretrained"] == "small_scenes"
+    assert summary["warnings"] == [] and len(summary["notes"]) == 1 and NOT_RELEASED in summary["notes"][0]
+    assert summary["model"]["config_name"] == "small" and summary["model"]["config"]["embed_dim"] == 64
+    assert summary["model"]["seed"] is None
     assert summary["input"]["image_width"] == 112 and summary["input"]["image_height"] == 84
+    assert summary["input"]["size"] == 112 and summary["input"]["example"]["size"] == [112, 84]
     assert summary["input"]["example"]["n_frames"] == N
     timing = summary["timing"]
     assert len(timing["latency_ms"]) == N and all(x > 0 for x in timing["latency_ms"])
@@ -138,7 +148,7 @@ def test_example_summary(example_run):
     parts = summary["cache"]["bytes"]
     assert parts["kv_keys_values"] > 0 and parts["kv_metadata"] > 0 and parts["camera_cache"] > 0
     assert parts["total"] >= parts["kv_keys_values"] + parts["kv_metadata"] + parts["camera_cache"]
-    cfg = runner.config_lib.tiny()
+    cfg = runner.config_lib.small()
     tokens = cfg.tokens_per_frame(84, 112)
     assert summary["cache"]["tokens_per_frame"] == tokens
     assert parts["kv_keys_values"] == 2 * 4 * cfg.depth * cfg.num_heads * cfg.head_dim * \
@@ -151,14 +161,84 @@ def test_example_summary(example_run):
     assert summary["frame_names"] == [f"frame_{i:04d}" for i in range(N)]
 
 
-def test_run_on_a_folder_prints_a_short_report_and_warns_about_random_weights(capsys, tmp_path, example_input):
+def test_example_is_scored_against_its_ground_truth(example_run):
+    """The shipped weights on the example they were trained for (6 frames at 112x84; measured: Abs Rel 0.11,
+    delta<1.25 0.92, where random weights of the same preset give 0.34 / 0.41 and random tiny 0.23 / 0.56)."""
+    summary = eio.read_json(example_run / "summary.json")
+    metrics = summary["example_metrics"]
+    assert metrics["frames"] == N and "Sim(3)" in metrics["protocol"]
+    assert metrics["abs_rel"] < 0.18 and metrics["delta_1.25"] > 0.8
+    assert 0 < metrics["ate"] < metrics["path_length"] and metrics["path_length"] > 0.5
+    assert metrics["ate_pct_path"] == pytest.approx(100 * metrics["ate"] / metrics["path_length"])
+    # The same numbers as the training's own evaluation computes from the streamed outputs and the ground truth.
+    from evict3r_jax.train.evaluate import sequence_metrics
+
+    truth = example.read_example_ground_truth(example_run / "input")
+    frames = [eio.read_frame_npz(example_run / "frames" / f"frame_{i:04d}.npz") for i in range(N)]
+    expected = sequence_metrics(np.stack([f["depth"] for f in frames]), np.stack([f["extrinsic"] for f in frames]),
+                                truth["depth"], truth["extrinsic"])
+    for key, value in expected.items():
+        assert metrics[key] == pytest.approx(value, rel=1e-9), key
+
+
+def test_example_with_random_weights_warns_loudly_and_scores_worse(capsys, tmp_path, example_run):
+    code, out, err = run_cli(capsys, "run", "--example", "--example-frames", N, "--out", tmp_path / "out",
+                             "--random-weights", "--preset", "small", *FAST)
+    assert code == 0, err
+    assert "RANDOM WEIGHTS" in err and "RANDOM WEIGHTS" in out   # loud in the log and in the final report
+    assert NOT_RELEASED not in out + err
+    summary = eio.read_json(tmp_path / "out" / "summary.json")
+    assert summary["random_weights"] is True and summary["pretrained"] is None and summary["notes"] == []
+    assert any("RANDOM WEIGHTS" in w and "--random-weights" in w for w in summary["warnings"])
+    assert summary["model"]["seed"] == 0 and summary["model"]["config_name"] == "small"
+    random, trained = summary["example_metrics"], eio.read_json(example_run / "summary.json")["example_metrics"]
+    assert random["abs_rel"] > 0.25 and random["delta_1.25"] < 0.6       # measured 0.34 / 0.41
+    assert random["abs_rel"] > trained["abs_rel"] + 0.1 and random["delta_1.25"] < trained["delta_1.25"] - 0.2
+    assert "example vs ground truth (6 frames): depth Abs Rel" in out
+
+
+def test_weights_without_a_checkpoint():
+    """The shipped weights by default or for their own preset; random ones for --random-weights (default tiny) or
+    another preset; the example's default size follows."""
+    from evict3r_jax import pretrained
+
+    shipped = runner.load_model()
+    assert shipped.pretrained == "small_scenes" and not shipped.random_weights and shipped.warning is None
+    assert shipped.cfg == runner.config_lib.small() and shipped.config_name == "small"
+    assert NOT_RELEASED in shipped.note
+    assert runner.load_model(preset="small").pretrained == "small_scenes"
+    assert runner.resolve_config(None, None) == (runner.config_lib.small(), "small")
+    assert runner.resolve_config(None, None, random_weights=True) == (runner.config_lib.tiny(), "tiny")
+    random = runner.load_model(preset="tiny")
+    assert random.random_weights and random.pretrained is None and random.note is None
+    assert "RANDOM WEIGHTS" in random.warning and "--preset tiny" in random.warning
+    assert pretrained.image_size() == (112, 84) and runner.example_size(112) == (112, 84)
+    assert runner.example_run_size() == runner.example_run_size(preset="small") == 112
+    assert runner.example_run_size(random_weights=True) == runner.example_run_size(preset="tiny") == 518
+    assert runner.example_run_size(checkpoint="ckpt") == 518
+    assert runner.example_run_size(model=shipped) == 112 and runner.example_run_size(model=random) == 518
+    with pytest.raises(runner.RunError, match="--random-weights"):
+        runner.load_model("ckpt", random_weights=True)
+
+
+def test_random_weights_with_a_checkpoint_is_refused(capsys, tmp_path, example_input):
+    for source in (["--example"], [example_input]):
+        assert_refused(capsys, ["run", *source, "--out", tmp_path / "out", "--random-weights", "--checkpoint",
+                                example_input, *FAST], "--random-weights", "--checkpoint")
+        assert not (tmp_path / "out").exists()
+
+
+def test_run_on_a_folder_prints_a_short_report_with_the_shipped_weights_note(capsys, tmp_path, example_input):
     code, out, err = run_cli(capsys, "run", example_input, "--out", tmp_path / "out", "--max-frames", 3,
                              "--capacity-frames", N, *FAST)
     assert code == 0, err
-    assert "RANDOM WEIGHTS" in err and "RANDOM WEIGHTS" in out   # loud in the log and in the final report
+    assert NOT_RELEASED in err and NOT_RELEASED in out   # in the log and in the final report
+    assert "RANDOM WEIGHTS" not in out + err and "WARNING" not in out + err
     assert "3 frames" in out and len(out.splitlines()) <= 5
     summary = eio.read_json(tmp_path / "out" / "summary.json")
     assert summary["frames"] == 3 and summary["completed"]
+    assert summary["pretrained"] == "small_scenes" and summary["warnings"] == []
+    assert "example_metrics" not in summary   # only the example has a ground truth to score against
     assert len(eio.read_tum(tmp_path / "out" / "trajectory_tum.txt")[0]) == 3
 
 
@@ -394,6 +474,7 @@ def test_convert_round_trip_and_run_with_it(capsys, tmp_path, tiny_state_dict, e
     assert "RANDOM WEIGHTS" not in out + err
     summary = eio.read_json(tmp_path / "out" / "summary.json")
     assert summary["random_weights"] is False and summary["warnings"] == []
+    assert summary["pretrained"] is None and summary["notes"] == [] and NOT_RELEASED not in out + err
     assert summary["model"]["config_name"] == "tiny" and summary["model"]["checkpoint"] == str(tmp_path / "ckpt")
 
 
@@ -490,6 +571,11 @@ def test_help_lists_the_commands(capsys):
     out = capsys.readouterr().out
     assert "run" in out and "convert" in out
     assert cli.main([]) == 2
+    with pytest.raises(SystemExit):
+        cli.main(["run", "--help"])
+    run_help = " ".join(capsys.readouterr().out.split())
+    assert "--random-weights" in run_help and "trained on generated scenes only (not the released checkpoint)" in \
+        run_help
 
 
 def test_run_with_an_eviction_budget_holds_it(capsys, tmp_path, example_input):
@@ -501,7 +587,7 @@ def test_run_with_an_eviction_budget_holds_it(capsys, tmp_path, example_input):
     summary = eio.read_json(out / "summary.json")
     assert summary["completed"] and summary["model"]["policy"] == "evict3r"
     assert sum(summary["evicted_tokens_per_layer"]) > 0
-    assert sum(summary["valid_tokens_per_layer"]) <= 4 * 2 * tokens_per_frame  # 4 layers x the budget
+    assert sum(summary["valid_tokens_per_layer"]) <= 4 * 2 * tokens_per_frame  # 4 layers (small's) x the budget
     assert len(list((out / "frames").glob("*.npz"))) == N
 
 

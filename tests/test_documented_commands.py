@@ -3,9 +3,11 @@ with no traceback and no ``--- Logging error ---`` (a bad %-format in a log call
 nothing else notices it).
 
 The lines run as written, in a scratch folder that holds what they name (``frames/``, ``video.mp4``, a
-``checkpoints.pth`` of the tiny preset), with ``--size``, ``--max-frames`` and ``--preset tiny`` appended (argparse
-keeps the last of a repeated option) and the real-model byte budget scaled to the tiny model. Lines whose
-arguments are placeholders for a user's data (``eval ... --data ROOT``) run with ``--help``.
+``checkpoints.pth`` of the tiny preset), with ``--size`` and ``--max-frames`` appended (argparse keeps the last of
+a repeated option), ``--preset tiny`` for the torch checkpoint, and the real-model byte budget scaled to the tiny
+model. Lines without ``--checkpoint`` run the shipped weights (preset small), as a user's would, or random tiny
+ones with ``--random-weights``. Lines whose arguments are placeholders for a user's data (``eval ... --data ROOT``)
+run with ``--help``.
 """
 
 from __future__ import annotations
@@ -64,7 +66,7 @@ def tiny_argv(line: str) -> list[str]:
     if "--checkpoint-every" in argv:
         argv += ["--checkpoint-every", "2"]   # a point before the interruption at frame 3
     if argv[0] == "run":
-        argv += TINY + (["--preset", "tiny"] if "--checkpoint" in argv or "--example" in argv else [])
+        argv += TINY + (["--preset", "tiny"] if "--checkpoint" in argv else [])
         if "--checkpoint" in argv and Path(argv[argv.index("--checkpoint") + 1]).is_dir():
             argv.remove("--preset"), argv.remove("tiny")   # a converted checkpoint names its own preset
     if argv[0] == "convert":
@@ -159,3 +161,9 @@ def test_every_documented_command_runs_with_a_clean_console(scratch, monkeypatch
             out = argv[argv.index("--out") + 1]
             summary = runner.eio.read_json(Path(out) / "summary.json")
             assert summary["model"]["policy"] == "evict3r" and "policy evict3r" in captured.out, console
+        if argv[0] == "run" and "--resume" not in argv and not interrupt:   # the weights used, said in its report
+            random = "--random-weights" in argv
+            assert ("RANDOM WEIGHTS" in captured.out) == random, console
+            assert ("trained on generated scenes only" in captured.out) == ("--checkpoint" not in argv and not random)
+            if "--example" in argv:
+                assert "example vs ground truth" in captured.out, console

@@ -3,8 +3,9 @@ equals an uninterrupted run's; a resume with other options or another input is r
 differences, and leaves the output folder as it was.
 
 The killed run is a subprocess that SIGKILLs itself when the step is called for frame KILL_AT (no cleanup,
-no finally: what a crash or the OOM killer leaves behind). Tiny preset, 56x42 frames, evict3r at a budget that
-evicts from frame 3 on, so the saved state carries real eviction scores.
+no finally: what a crash or the OOM killer leaves behind). The shipped weights (preset small, the default without
+--checkpoint), 56x42 frames, evict3r at a budget that evicts from frame 3 on, so the saved state carries real
+eviction scores.
 """
 
 from __future__ import annotations
@@ -88,6 +89,7 @@ def test_a_killed_run_keeps_its_last_resume_point(killed):
                                                 "--policy: saved None, given 'h2o'"]),
     (["--size", "112", "--seed", "3"], ["--seed: saved 0, given 3", "--size: saved 56, given 112"]),
     (["elsewhere/"], ["input: saved"]),
+    (["--random-weights"], ["--random-weights: saved False, given True"]),
 ])
 def test_a_resume_with_other_options_is_refused_listing_them(killed, capsys, argv, needles):
     before = {name: path.read_bytes() for name, path in files_of(killed).items()}
@@ -123,9 +125,10 @@ def test_resume_gives_the_uninterrupted_results(killed, uninterrupted, capsys):
     summary, reference = eio.read_json(killed / "summary.json"), eio.read_json(uninterrupted / "summary.json")
     assert summary["completed"] and summary["resumed"]["from_frame"] == 6
     for key in ("frames", "frame_names", "source_indices", "evicted_tokens_per_layer", "valid_tokens_per_layer",
-                "overflow_frames_per_layer", "camera", "stats_last_frame"):
+                "overflow_frames_per_layer", "camera", "stats_last_frame", "pretrained", "example_metrics"):
         assert summary[key] == reference[key], key
     assert sum(summary["evicted_tokens_per_layer"]) > 0
+    assert summary["pretrained"] == "small_scenes" and summary["example_metrics"]["frames"] == N
     assert len(summary["timing"]["latency_ms"]) == N
     assert not resume.resume_dir(killed).exists()            # a finished run needs no resume point
     assert not [p for p in killed.rglob(".*") if p.is_file()]   # the killed writes' temporary files are gone

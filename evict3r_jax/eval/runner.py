@@ -724,7 +724,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         plan_eval(args.task, data_root, _split(args.datasets), _split(args.densities), args.max_sequences)
         from evict3r_jax import runner
 
-        loaded = runner.load_model(args.checkpoint, args.preset, cache_dir=args.cache_dir, seed=args.seed)
+        loaded = runner.load_model(args.checkpoint, args.preset, cache_dir=args.cache_dir, seed=args.seed,
+                                   random_weights=args.checkpoint is None)  # the paper's benchmarks: real video
         if loaded.random_weights:
             banner = "!" * 100
             sys.stderr.write(f"{banner}\n{runner.RANDOM_WEIGHTS_WARNING}\n{banner}\n")

@@ -1,8 +1,12 @@
 """The streaming job behind ``evict3r-jax run``, usable from Python and notebooks.
 
     from evict3r_jax import runner
-    summary = runner.run_example("out/example", n_frames=8, size=112)        # built-in synthetic room
+    summary = runner.run_example("out/example", n_frames=8)      # built-in synthetic room, shipped weights, 112x84
     summary = runner.run_stream_to_dir("frames/", "out/scene", checkpoint="ckpt/streamvggt_1b")
+
+Without a checkpoint a run loads the shipped weights (``evict3r_jax.pretrained``: preset small, trained on
+generated scenes only, not the released checkpoint); ``random_weights=True``, or a preset other than theirs,
+runs random weights and says so loudly.
 
 A run validates everything it can before it starts (input, options, checkpoint, cache size), then streams the
 frames one at a time through the jitted step and writes every frame's results as soon as they exist:
@@ -18,6 +22,7 @@ and at the end (also when the stream stops early, for the frames done):
     DIR/intrinsics.json       per-frame intrinsics of the model's input pixels
     DIR/scene.glb             optional: point cloud and camera frusta (needs trimesh)
     DIR/summary.json          frames, timings, cache bytes, memory, per-layer cache occupancy, completion
+                              (and for the example: depth and pose metrics against its ground truth)
 
 A stream interrupted at frame k (an exception, a bad frame, Ctrl-C) keeps frames 0..k-1, writes the files
 above for them with ``completed: false, stopped_at: k``, and re-raises the original exception with the
@@ -33,16 +38,17 @@ uninterrupted run's.
 
 from evict3r_jax import config as config_lib  # noqa: F401 - runner.config_lib, used by tests and notebooks
 from evict3r_jax import io as eio  # noqa: F401
-from evict3r_jax.runner.models import (DEFAULT_CONVERT_PRESET, DEFAULT_PRESET_WITHOUT_CHECKPOINT,
-                                       RANDOM_WEIGHTS_WARNING, TORCH_SUFFIXES, LoadedModel, convert_checkpoint,
-                                       convert_torch_checkpoint, load_model, resolve_config)
+from evict3r_jax.runner.models import (DEFAULT_CONVERT_PRESET, DEFAULT_RANDOM_PRESET, NOT_THE_RELEASED_CHECKPOINT,
+                                       RANDOM_WEIGHTS_WARNING, SHIPPED_WEIGHTS, TORCH_SUFFIXES, LoadedModel,
+                                       convert_checkpoint, convert_torch_checkpoint, load_model, pretrained_note,
+                                       resolve_config, shipped_preset, uses_shipped_weights)
 from evict3r_jax.runner.options import (CAMERA_MODES, DEFAULT_CACHE_DIR, DEFAULT_CONF_PERCENTILE, DEFAULT_MAX_POINTS,
                                         DEFAULT_POLICY, SUPPORTED_DTYPES, RunError, RunOptions, policy_for)
 from evict3r_jax.runner.outputs import (DEPTH_DIR, EXAMPLE_INPUT_DIR, FRAMES_DIR, INTRINSICS_JSON, POINTS_PLY,
                                         SCENE_GLB, SUMMARY_JSON, TRAJECTORY_TUM)
-from evict3r_jax.runner.pipeline import (Run, StreamResult, StreamStart, example_size, finish, jitted_step,
-                                         prepare_example, resume_stream, run_example, run_stream_to_dir, set_up,
-                                         stream)
+from evict3r_jax.runner.pipeline import (Run, StreamResult, StreamStart, example_metrics, example_run_size,
+                                         example_size, finish, jitted_step, prepare_example, resume_stream,
+                                         run_example, run_stream_to_dir, set_up, stream)
 from evict3r_jax.runner.plan import cache_bytes_by_part, open_input, plan_cache
 from weights_convert.files import describe_offenders, describe_report, preset_name_of, report_dict
 

@@ -1,4 +1,5 @@
-"""The weights of a run: a converted orbax directory, a torch file converted on the fly (and cached), or random."""
+"""The weights of a run: the shipped trained weights (the default), a converted orbax directory, a torch file
+converted on the fly (and cached), or random."""
 
 from __future__ import annotations
 
@@ -13,17 +14,39 @@ from typing import Any
 
 from evict3r_jax import config as config_lib
 from evict3r_jax import io as eio
+from evict3r_jax import pretrained
 from evict3r_jax.runner.options import DEFAULT_CACHE_DIR, RunError
 
 logger = logging.getLogger("evict3r_jax.runner")
 
-DEFAULT_PRESET_WITHOUT_CHECKPOINT = "tiny"
+SHIPPED_WEIGHTS = pretrained.DEFAULT_NAME   # what a run without --checkpoint loads (evict3r_jax/weights/<name>)
+DEFAULT_RANDOM_PRESET = "tiny"              # the preset of --random-weights without --preset
 DEFAULT_CONVERT_PRESET = "streamvggt_1b"
 TORCH_SUFFIXES = (".pth", ".pt", ".bin", ".safetensors")
 RANDOM_WEIGHTS_WARNING = (
-    "!!! RANDOM WEIGHTS !!! no checkpoint given: the model runs with RANDOM WEIGHTS, so depth, points and poses mean nothing "
-    "(convert one with `evict3r-jax convert checkpoints.pth DIR` and pass --checkpoint DIR)"
+    "!!! RANDOM WEIGHTS !!! the model runs with RANDOM WEIGHTS, so depth, points and poses mean nothing "
+    "(convert a checkpoint with `evict3r-jax convert checkpoints.pth DIR` and pass --checkpoint DIR)"
 )
+NOT_THE_RELEASED_CHECKPOINT = f"{pretrained.TRAINED_ON} (not the released checkpoint)"
+
+
+def shipped_preset(name: str = SHIPPED_WEIGHTS) -> str:
+    """The preset of the shipped weights ``name`` (``small``)."""
+    return pretrained.pretrained_info(name)["preset"]
+
+
+def uses_shipped_weights(checkpoint=None, preset: str | None = None, random_weights: bool = False) -> bool:
+    """Whether a run with these options loads the shipped weights: no checkpoint, no --random-weights, and no
+    preset or the shipped weights' own."""
+    return checkpoint is None and not random_weights and (preset is None or preset == shipped_preset())
+
+
+def pretrained_note(name: str = SHIPPED_WEIGHTS) -> str:
+    """The line a run with the shipped weights shows in its log, its final report and its summary."""
+    info = pretrained.pretrained_info(name)
+    width, height = info["size"]
+    return (f"weights: the shipped {name} (preset {info['preset']}, trained at {width}x{height}), "
+            f"{NOT_THE_RELEASED_CHECKPOINT}; pass --checkpoint for the released StreamVGGT weights")
 
 
 @dataclass
@@ -33,10 +56,24 @@ class LoadedModel:
     params: Any
     cfg: config_lib.ModelConfig
     config_name: str                       # a preset name, or "custom" for a checkpoint of another architecture
-    checkpoint: str | None                 # the path the user gave, None for random weights
+    checkpoint: str | None                 # the path the user gave, None for the shipped or random weights
     converted_dir: str | None = None       # the orbax directory actually loaded (the cache entry for a .pth)
     random_weights: bool = False
     conversion: dict | None = None         # the converter's report when a torch file was converted now
+    pretrained: str | None = None          # the shipped weights' name (evict3r_jax.pretrained) when loaded
+    random_reason: str | None = None       # why the weights are random ("--random-weights", a preset without any)
+
+    @property
+    def note(self) -> str | None:
+        """What to tell the user about the shipped weights (None for a checkpoint or random weights)."""
+        return pretrained_note(self.pretrained) if self.pretrained is not None else None
+
+    @property
+    def warning(self) -> str | None:
+        """The loud random-weights warning (None for trained weights)."""
+        if not self.random_weights:
+            return None
+        return RANDOM_WEIGHTS_WARNING + (f" [{self.random_reason}]" if self.random_reason else "")
 
 
 def _preset(name: str) -> config_lib.ModelConfig:
@@ -92,12 +129,22 @@ def _load_orbax(directory: Path):
                        f"parameters; {type(error).__name__}):\n{text}") from error
 
 
-def resolve_config(checkpoint: str | os.PathLike | None = None, preset: str | None = None):
+def _check_random_weights(checkpoint, random_weights: bool) -> None:
+    if random_weights and checkpoint is not None:
+        raise RunError("option --random-weights: a run has either --checkpoint or --random-weights, not both")
+
+
+def resolve_config(checkpoint: str | os.PathLike | None = None, preset: str | None = None,
+                   random_weights: bool = False):
     """(config, its name) that ``load_model`` will load, without loading any weights (cheap checks first)."""
     from weights_convert.files import preset_name_of
 
+    _check_random_weights(checkpoint, random_weights)
     if checkpoint is None:
-        name = preset or DEFAULT_PRESET_WITHOUT_CHECKPOINT
+        if uses_shipped_weights(checkpoint, preset, random_weights):
+            name = shipped_preset()
+        else:
+            name = preset or DEFAULT_RANDOM_PRESET
         return _preset(name), name
     path = Path(checkpoint).expanduser()
     if not path.exists():
@@ -125,20 +172,34 @@ def resolve_config(checkpoint: str | os.PathLike | None = None, preset: str | No
 
 
 def load_model(checkpoint: str | os.PathLike | None = None, preset: str | None = None,
-               cache_dir: str | os.PathLike | None = None, seed: int = 0) -> LoadedModel:
+               cache_dir: str | os.PathLike | None = None, seed: int = 0,
+               random_weights: bool = False) -> LoadedModel:
     """Parameters for a run.
 
-    checkpoint: None (random weights of ``preset``, default "tiny"), an orbax directory written by ``convert``
-        (its config is used; a ``preset`` that disagrees is an error), or a torch .pth/.pt/.safetensors file,
-        converted onto ``preset`` (default streamvggt_1b) and cached under ``cache_dir`` keyed by the file's
-        path, size and mtime, so the next run loads the cached orbax directory.
+    checkpoint: None (the shipped weights, ``pretrained.load_pretrained()``: preset ``small`` trained on
+        generated scenes only, when ``preset`` is None or ``small``; random weights of ``preset`` seeded by
+        ``seed`` for any other preset), an orbax directory written by ``convert`` (its config is used; a
+        ``preset`` that disagrees is an error), or a torch .pth/.pt/.safetensors file, converted onto ``preset``
+        (default streamvggt_1b) and cached under ``cache_dir`` keyed by the file's path, size and mtime, so the
+        next run loads the cached orbax directory.
+    random_weights: random weights of ``preset`` (default tiny) instead of the shipped ones; with a checkpoint
+        it is an error.
     """
-    cfg, name = resolve_config(checkpoint, preset)
+    cfg, name = resolve_config(checkpoint, preset, random_weights)
+    if checkpoint is None and uses_shipped_weights(checkpoint, preset, random_weights):
+        cfg, params = pretrained.load_pretrained(SHIPPED_WEIGHTS)
+        loaded = LoadedModel(params, cfg, name, None, pretrained=SHIPPED_WEIGHTS)
+        logger.info("%s", loaded.note)
+        return loaded
     if checkpoint is None:
         from evict3r_jax import model
 
-        logger.warning("%s", RANDOM_WEIGHTS_WARNING)
-        return LoadedModel(model.init_params(cfg, seed=seed), cfg, name, None, random_weights=True)
+        why = ("--random-weights" if random_weights else
+               f"--preset {name} has no shipped weights (they are preset {shipped_preset()})")
+        loaded = LoadedModel(model.init_params(cfg, seed=seed), cfg, name, None, random_weights=True,
+                             random_reason=why)
+        logger.warning("%s", loaded.warning)
+        return loaded
     path = Path(checkpoint).expanduser()
     if path.is_dir():
         params, cfg = _load_orbax(path)

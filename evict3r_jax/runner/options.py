@@ -28,6 +28,9 @@ class RunOptions:
     """Every option of ``run_stream_to_dir``. The first group decides the stream's results, so a resumed run must
     repeat it exactly; the second only shapes the files written at the end.
 
+    checkpoint / preset / random_weights / seed: the weights (``models.load_model``): without a checkpoint the
+        shipped trained weights (preset small), random ones (seeded) with random_weights or another preset.
+
     policy / budget: eviction (``evict3r_jax.eviction``); a budget without a policy runs ``evict3r``, neither
         keeps every token. ``budget`` as ``budgets.Budget.parse`` reads it: "0.3" (a fraction of the stream's
         length), "4000tok" (tokens per layer) or "512MB" (the whole cache).
@@ -39,6 +42,7 @@ class RunOptions:
 
     checkpoint: str | None = None
     preset: str | None = None
+    random_weights: bool = False    # random weights of preset (default tiny) instead of the shipped ones
     seed: int = 0
     dtype: str = "float32"
     camera_mode: str = "upstream"
@@ -91,6 +95,8 @@ def _positive_integer(value, flag: str, minimum: int = 1, why: str = ""):
 
 def check_options(options: RunOptions) -> None:
     """RunError naming the option for any value that cannot work, before anything is read."""
+    if options.random_weights and options.checkpoint is not None:
+        raise RunError("option --random-weights: a run has either --checkpoint or --random-weights, not both")
     if options.dtype not in SUPPORTED_DTYPES:
         raise RunError(f"option --dtype {options.dtype}: choose one of {', '.join(SUPPORTED_DTYPES)}")
     if options.camera_mode not in CAMERA_MODES:

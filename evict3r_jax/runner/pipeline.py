@@ -27,7 +27,7 @@ from evict3r_jax import config as config_lib
 from evict3r_jax import io as eio
 from evict3r_jax.runner import outputs as out
 from evict3r_jax.runner import resume as resume_lib
-from evict3r_jax.runner.models import RANDOM_WEIGHTS_WARNING, LoadedModel, load_model, resolve_config
+from evict3r_jax.runner.models import LoadedModel, load_model, resolve_config, uses_shipped_weights
 from evict3r_jax.runner.options import OUTPUT_ONLY_OPTIONS, RunError, RunOptions, check_options, point_filter
 from evict3r_jax.runner.plan import (CachePlan, OpenedInput, cache_bytes_by_part, describe_cache, open_input,
                                      plan_cache, tree_bytes)
@@ -69,6 +69,8 @@ class Run:
         """What a resumed run must share with this one besides its options: the input's files and the model."""
         model = {"config_name": self.loaded.config_name,
                  "config": json.loads(json.dumps(dataclasses.asdict(self.loaded.cfg)))}
+        if self.loaded.pretrained is not None:  # absent otherwise, as in the points of earlier versions
+            model["pretrained"] = self.loaded.pretrained
         return {"input": self.opened.fingerprint(), "model": model}
 
 
@@ -105,7 +107,7 @@ def set_up(input: str | os.PathLike, out_dir: str | os.PathLike, options: RunOpt
         raise RunError(f"option --out: {out_dir} exists and is not a directory")
     opened = open_input(input, options)
     cfg, cfg_name = ((model.cfg, model.config_name) if model is not None
-                     else resolve_config(options.checkpoint, options.preset))
+                     else resolve_config(options.checkpoint, options.preset, options.random_weights))
     track_points = None
     if options.track is not None:
         from evict3r_jax.runner import tracking
@@ -114,7 +116,8 @@ def set_up(input: str | os.PathLike, out_dir: str | os.PathLike, options: RunOpt
         track_points = tracking.query_points(options.track, opened.image_size)
     plan, abstract_state = plan_cache(opened, options, cfg)
     loaded = model if model is not None else load_model(options.checkpoint, options.preset, options.cache_dir,
-                                                        options.seed)
+                                                        options.seed, options.random_weights)
+    _hint_trained_size(loaded, opened.image_size)
     run = Run(out_dir, opened, plan, abstract_state, loaded, {}, started_at, example, track_points)
     if expect is not None:
         _refuse_other_identity(out_dir, expect, run.identity())
@@ -127,6 +130,17 @@ def set_up(input: str | os.PathLike, out_dir: str | os.PathLike, options: RunOpt
                 "?" if opened.n_frames is None else opened.n_frames, width, height, opened.source.description,
                 out_dir, loaded.config_name, describe_cache(plan, abstract_state))
     return run
+
+
+def _hint_trained_size(loaded: LoadedModel, image_size) -> None:
+    if loaded.pretrained is None:
+        return
+    from evict3r_jax import pretrained
+
+    trained = tuple(pretrained.image_size(loaded.pretrained))
+    if tuple(image_size) != trained:
+        logger.info("the shipped weights were trained on %dx%d frames of generated scenes; these are %dx%d "
+                    "(--size %d gives frames of their width)", *trained, *image_size, trained[0])
 
 
 def start_summary(run: Run) -> dict:
@@ -143,7 +157,9 @@ def start_summary(run: Run) -> dict:
         "frames": 0,
         "frames_expected": opened.n_frames,
         "random_weights": loaded.random_weights,
-        "warnings": [RANDOM_WEIGHTS_WARNING] if loaded.random_weights else [],
+        "pretrained": loaded.pretrained,
+        "warnings": [loaded.warning] if loaded.random_weights else [],
+        "notes": [loaded.note] if loaded.pretrained is not None else [],
         "input": {
             "path": str(opened.source.description), "kind": opened.source.kind,
             "source_files": len(opened.source.paths) if opened.source.kind == "images" else 1,
@@ -154,6 +170,7 @@ def start_summary(run: Run) -> dict:
         "model": {
             "config_name": loaded.config_name, "checkpoint": loaded.checkpoint,
             "converted_checkpoint_dir": loaded.converted_dir, "random_weights": loaded.random_weights,
+            "pretrained": loaded.pretrained, "random_reason": loaded.random_reason,
             "seed": o.seed if loaded.random_weights else None, "dtype": o.dtype, "camera_mode": o.camera_mode,
             "policy": run.plan.policy, "budget": o.budget, "temp": o.temp, "window": o.window,
             "headroom": o.headroom,
@@ -338,6 +355,12 @@ def finish(run: Run, result: StreamResult) -> dict:
             logger.error("could not write %s: %s", tracking.TRACKS_NPZ, failure)
             summary.setdefault("output_errors", []).append(f"{tracking.TRACKS_NPZ}: {type(failure).__name__}: "
                                                            f"{failure}")
+    if run.example is not None and done:
+        try:
+            summary["example_metrics"] = example_metrics(run.example, done)
+        except Exception as failure:  # noqa: BLE001 - a report, never a reason to lose the run's files
+            logger.error("could not score the example against its ground truth: %s", failure)
+            summary.setdefault("output_errors", []).append(f"example_metrics: {type(failure).__name__}: {failure}")
     out.finish_summary(summary, done, result.latencies, result.read_ms, result.totals, result.compile_s,
                        jax.devices()[0], run.started_at, run.out_dir)
     eio.write_json(run.out_dir / out.SUMMARY_JSON, summary)
@@ -431,6 +454,48 @@ def example_size(size: int = eio.DEFAULT_TARGET_SIZE) -> tuple[int, int]:
     return size, max(14, eio.round_to_patch_multiple(size * 392 / 518))
 
 
+def example_run_size(model: LoadedModel | None = None, checkpoint=None, preset: str | None = None,
+                     random_weights: bool = False) -> int:
+    """The example's default width: the shipped weights' training width (112) when they are used, else 518."""
+    from evict3r_jax import pretrained
+
+    if model is not None:
+        name = model.pretrained
+    else:
+        name = pretrained.DEFAULT_NAME if uses_shipped_weights(checkpoint, preset, random_weights) else None
+    return pretrained.image_size(name)[0] if name is not None else eio.DEFAULT_TARGET_SIZE
+
+
+EXAMPLE_METRICS_PROTOCOL = (
+    "the streamed depth and extrinsics against the example's ground truth, as evict3r_jax.train.evaluate: depth "
+    "Abs Rel and delta<1.25 after one L1-optimal scale for the whole sequence; ATE after a Sim(3) alignment of the "
+    "camera centres (room units, metres), also as % of the ground-truth path length (null when undefined)")
+
+
+def example_metrics(example_info: dict, done: list) -> dict:
+    """Depth and pose accuracy of the frames ``done`` against the example's ground truth (``prepare_example``'s
+    record): abs_rel, delta_1.25, ate, path_length, ate_pct_path (None where not a number) and the frames scored.
+
+    Reads each frame's depth and extrinsic back from its npz (the ground truth's frame of each is its source
+    index), so nothing of the stream is kept in memory for it."""
+    from evict3r_jax.train.evaluate import sequence_metrics
+
+    truth = eio.read_frame_npz(example_info["ground_truth"]["npz"])
+    indices = [record.source_index for record in done]
+    depths, extrinsics = [], []
+    for record in done:
+        with np.load(record.npz) as data:
+            depths.append(np.asarray(data["depth"], np.float32).reshape(data["depth"].shape[:2]))
+            extrinsics.append(np.asarray(data["extrinsic"], np.float64))
+    gt_depth = truth["depth"][indices]
+    if depths[0].shape != gt_depth.shape[1:]:
+        raise RunError(f"the model's frames are {depths[0].shape[1]}x{depths[0].shape[0]}, the example's "
+                       f"{gt_depth.shape[2]}x{gt_depth.shape[1]} (--mode pad?)")
+    metrics = sequence_metrics(np.stack(depths), np.stack(extrinsics), gt_depth, truth["extrinsic"][indices])
+    metrics = {key: (float(value) if np.isfinite(value) else None) for key, value in metrics.items()}
+    return {**metrics, "frames": len(done), "protocol": EXAMPLE_METRICS_PROTOCOL}
+
+
 def prepare_example(out_dir: str | os.PathLike, n_frames: int = 16, size: int = eio.DEFAULT_TARGET_SIZE) -> dict:
     """Write the built-in synthetic sequence (frames and ground truth) into ``out_dir/input``."""
     from evict3r_jax import example
@@ -449,11 +514,20 @@ def prepare_example(out_dir: str | os.PathLike, n_frames: int = 16, size: int = 
     }
 
 
-def run_example(out_dir: str | os.PathLike, n_frames: int = 16, size: int = eio.DEFAULT_TARGET_SIZE,
-                **kwargs) -> dict:
-    """Write the example into ``out_dir/input`` and stream it into ``out_dir`` (kwargs as run_stream_to_dir)."""
+def run_example(out_dir: str | os.PathLike, n_frames: int = 16, size: int | None = None, **kwargs) -> dict:
+    """Write the example into ``out_dir/input`` and stream it into ``out_dir`` (kwargs as run_stream_to_dir); the
+    summary's ``example_metrics`` scores the run against the example's ground truth.
+
+    size: the model input width the example is rendered at (4:3, ``example_size``); default: 112 (112x84, what
+    they were trained on) with the shipped weights, 518 with a checkpoint or random weights.
+    """
     out_dir = Path(out_dir).expanduser()
     if out_dir.exists() and not out_dir.is_dir():
         raise RunError(f"option --out: {out_dir} exists and is not a directory")
+    if size is None:
+        size = example_run_size(kwargs.get("model"), kwargs.get("checkpoint"), kwargs.get("preset"),
+                                bool(kwargs.get("random_weights")))
+    fields = {f.name for f in dataclasses.fields(RunOptions)}
+    check_options(RunOptions(**{k: v for k, v in kwargs.items() if k in fields}, size=size))  # before writing
     info = prepare_example(out_dir, n_frames, size)
     return run_stream_to_dir(info["folder"], out_dir, size=size, example=info, **kwargs)
