@@ -94,7 +94,7 @@ def free_slots(valid: Bool[Array, "C"], count: int) -> Int[Array, "count"]:
     return jnp.nonzero(~valid, size=count, fill_value=valid.shape[0])[0]
 
 
-ATTENTION_KERNELS = ("auto", "blocked", "flash")
+ATTENTION_KERNELS = ("auto", "blocked", "cpu", "flash")
 # Keys per block of the blocked attention when the capacity allows it (capacities above the stream's key_block
 # are multiples of it, so of this too). Measured on one core, 6 heads x 1041 queries over 16 frames of keys:
 # blocks of 1024 / 512 / 256 / 128 keys took 391 / 322 / 306 / 299 ms (428 / 334 / 309 / 299 on a rerun), with
@@ -112,18 +112,35 @@ def attention_block(capacity: int, key_block: int) -> int:
 
 
 def cache_attention_fn(kernel: str = "auto"):
-    """The attention over the cache: ``"blocked"`` (``layers.blocked_attention``, XLA ops, the CPU path),
-    ``"flash"`` (the Pallas kernel, statistic from the same kernel; interpret mode on CPU, for tests) or
-    ``"auto"``: flash on GPU/TPU, blocked on CPU. Both have the same contract and give the same tokens."""
+    """The attention over the cache: ``"blocked"`` (``layers.blocked_attention``, XLA ops), ``"cpu"`` (the C++
+    kernel of ``kernels.cpu_attention``, built on first use), ``"flash"`` (the Pallas kernel, statistic from the
+    same kernel; interpret mode on CPU, for tests) or ``"auto"``: flash on GPU/TPU; on CPU the C++ kernel where
+    it can run this attention (f32, its head sizes, a compiler present), else blocked. All have the same
+    contract and give the same tokens."""
     if kernel not in ATTENTION_KERNELS:
         raise ValueError(f"attention kernel must be one of {ATTENTION_KERNELS}, got {kernel!r}")
-    if kernel == "auto":
-        kernel = "blocked" if jax.default_backend() == "cpu" else "flash"
+    if kernel == "auto" and jax.default_backend() != "cpu":
+        kernel = "flash"
     if kernel == "blocked":
         return layers.blocked_attention
-    from evict3r_jax.kernels.flash_attention import flash_attention
+    if kernel == "flash":
+        from evict3r_jax.kernels.flash_attention import flash_attention
 
-    return flash_attention
+        return flash_attention
+    from evict3r_jax.kernels import cpu_attention
+
+    if kernel == "cpu":
+        return cpu_attention.cache_attention
+    return _cpu_attention_or_blocked
+
+
+def _cpu_attention_or_blocked(q, k, v, allowed, block: int, with_key_totals: bool):
+    """CPU "auto": decided at trace time from the operands' head size and dtype."""
+    from evict3r_jax.kernels import cpu_attention
+
+    if cpu_attention.available(q.shape[-1], q.dtype):
+        return cpu_attention.cache_attention(q, k, v, allowed, block, with_key_totals)
+    return layers.blocked_attention(q, k, v, allowed, block, with_key_totals)
 
 
 def global_attention_over_cache(frame_index: Int[Array, ""], key_block: int, with_stats: bool,

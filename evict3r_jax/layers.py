@@ -195,7 +195,7 @@ def blocked_attention(q: Float[Array, "h m d"], k: Float[Array, "h c d"], v: Flo
     Blocks with no valid key are skipped (``lax.cond``), so a step costs what the cache holds, not its
     capacity. Under ``jax.vmap`` (a budget sweep) a batched ``cond`` would become a select that computes every
     block for every member, so the batching rule maps the members one after another instead
-    (``_map_over_members``): each member skips its own empty blocks.
+    (``map_over_members``): each member skips its own empty blocks.
     """
     c = k.shape[1]
     if c % block:
@@ -207,11 +207,11 @@ def blocked_attention(q: Float[Array, "h m d"], k: Float[Array, "h c d"], v: Flo
 def _blocked_attention_fn(block: int, with_key_totals: bool):
     fn = jax.custom_batching.custom_vmap(
         functools.partial(_blocked_attention_impl, block=block, with_key_totals=with_key_totals))
-    fn.def_vmap(functools.partial(_map_over_members, fn))
+    fn.def_vmap(functools.partial(map_over_members, fn))
     return fn
 
 
-def _map_over_members(fn, axis_size: int, in_batched, *args):
+def map_over_members(fn, axis_size: int, in_batched, *args):
     """vmap rule: run ``fn`` member by member (``lax.map``), unbatched operands shared by all members."""
     batched = [a for a, b in zip(args, in_batched) if b]
 

@@ -64,6 +64,13 @@ def test_flop_count_walks_scans_conds_and_custom_vmap():
     att = lambda q, k: layers.blocked_attention(q, k, k, jnp.ones(c, bool), 16, True)
     ops = breakdown.heavy_ops(jax.make_jaxpr(att)(jnp.ones((h, m, d)), jnp.ones((h, c, d))))
     assert sum(op.flops * m_ for op, m_ in ops.items()) == 3 * 2 * h * m * c * d
+    # The C++ CPU kernel (an FFI call) counts as the blocked attention it replaces.
+    from evict3r_jax.kernels import cpu_attention
+
+    if cpu_attention.available(d, jnp.float32):
+        kernel = lambda q, k: cpu_attention.cache_attention(q, k, k, jnp.ones(c, bool), 16, True)
+        ops = breakdown.heavy_ops(jax.make_jaxpr(kernel)(jnp.ones((h, m, d)), jnp.ones((h, c, d))))
+        assert sum(op.flops * m_ for op, m_ in ops.items()) == 3 * 2 * h * m * c * d
 
 
 def test_breakdown_jax_only_prints_every_component(capsys, tmp_path):

@@ -84,13 +84,13 @@ def test_run_stream_rejects_bad_frames(tiny):
         stream.init_state(cfg, (40, 56), capacity_frames=2)
 
 
-def test_flash_kernel_step_equals_blocked_step(tiny):
-    """The GPU/TPU cache attention (Pallas kernel, interpret mode here) keeps the same tokens and outputs."""
+def test_attention_kernels_give_the_blocked_step(tiny):
+    """The CPU C++ kernel and the GPU/TPU Pallas kernel (interpret mode here) keep the same tokens and outputs."""
     from evict3r_jax.budgets import Budget
 
     cfg, params = tiny
     results = {}
-    for attention in ("blocked", "flash"):
+    for attention in ("blocked", "cpu", "flash"):
         state = stream.init_state(cfg, (42, 56), policy="evict3r", budget=Budget.tokens(20))
         step_fn = stream.make_step(cfg, policy="evict3r", attention=attention)
         depths = []
@@ -99,7 +99,8 @@ def test_flash_kernel_step_equals_blocked_step(tiny):
             depths.append(np.asarray(out["depth"]))
         assert int(np.asarray(out["stats"]["evicted"]).sum()) > 0  # eviction ran, so the statistic mattered
         results[attention] = (np.stack(depths), np.asarray(state.kv.valid))
-    assert rel_err(results["flash"][0], results["blocked"][0]) < 1e-5
-    np.testing.assert_array_equal(results["flash"][1], results["blocked"][1])
+    for kernel in ("cpu", "flash"):
+        assert rel_err(results[kernel][0], results["blocked"][0]) < 1e-5
+        np.testing.assert_array_equal(results[kernel][1], results["blocked"][1])
     with pytest.raises(ValueError, match="attention kernel"):
         cache.cache_attention_fn("nope")

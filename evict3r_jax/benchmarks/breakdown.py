@@ -30,10 +30,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evict3r_jax import aggregator, cache, eviction, stream
+from evict3r_jax import aggregator, cache, eviction, layers, stream
 from evict3r_jax.budgets import Budget
 from evict3r_jax.config import ModelConfig
 from evict3r_jax.heads import camera, dpt
+from evict3r_jax.kernels import cpu_attention
 
 HEAVY_PRIMITIVES = ("dot_general", "conv_general_dilated")
 
@@ -85,11 +86,22 @@ def heavy_ops(jaxpr, multiplicity: int = 1, found: dict | None = None) -> dict:
                 found[op] = found.get(op, 0) + m
         elif name == "while":
             heavy_ops(eqn.params["body_jaxpr"], multiplicity, found)  # trip count unknown: counted once
+        elif name == "ffi_call" and eqn.params["target_name"] == cpu_attention.TARGET:
+            heavy_ops(_cpu_kernel_as_blocked(eqn), multiplicity, found)
         else:  # pjit, custom_jvp/vjp, custom_vmap ("call"), remat
             for key in ("jaxpr", "call_jaxpr", "fun_jaxpr", "call"):
                 if key in eqn.params:
                     heavy_ops(eqn.params[key], multiplicity, found)
     return found
+
+
+def _cpu_kernel_as_blocked(eqn):
+    """The C++ cache attention counted as the blocked attention it replaces (the same matmuls over every
+    block of the capacity), so FLOPs and own-shape rates compare with the XLA form."""
+    q, k, v, allowed = (jax.ShapeDtypeStruct(x.aval.shape, x.aval.dtype) for x in eqn.invars)
+    with_totals = dict(eqn.params["attributes"])["with_totals"]
+    block = cache.attention_block(k.shape[1], cache.ATTENTION_BLOCK)
+    return jax.make_jaxpr(lambda *xs: layers.blocked_attention(*xs, block, with_totals))(q, k, v, allowed)
 
 
 def _time(fn: Callable, args: tuple, repeats: int) -> tuple[float, float]:

@@ -1,0 +1,139 @@
+"""The CPU attention kernel over the key cache: cpu_attention.cc built on first use and called through the XLA FFI.
+
+``cache_attention(q, k, v, allowed, block, with_key_totals)`` has the contract of ``layers.blocked_attention``
+(output [h, m, d] and Evict3R's per-key totals [c]) and is what ``cache.cache_attention_fn("auto")`` picks on
+the CPU when ``available()``: f32, head dimension 16/32/64/128, a C++ compiler on the PATH (``$CXX`` or g++).
+Otherwise the blocked XLA attention is used, with the same results. The library is compiled once per source,
+compiler, jaxlib and CPU (``-march=native``) into ``$EVICT3R_KERNEL_CACHE`` (default ~/.cache/evict3r_jax/kernels).
+
+Environment: ``EVICT3R_CPU_KERNEL=0`` turns the kernel off; ``EVICT3R_CPU_THREADS=N`` sets its threads (default:
+the CPUs this process may run on; the benchmarks' ``--threads`` sets it).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+logger = logging.getLogger("evict3r_jax.kernels")
+
+SOURCE = Path(__file__).with_name("cpu_attention.cc")
+TARGET = "evict3r_cache_attention"
+HEAD_DIMS = (16, 32, 64, 128)
+FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-w")
+
+
+def _cpu_signature() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or platform.machine()
+
+
+def _library_path(compiler: str) -> Path:
+    version = subprocess.run([compiler, "--version"], capture_output=True, text=True, check=True).stdout
+    import jaxlib
+
+    parts = [SOURCE.read_text(), " ".join(FLAGS), version, jaxlib.__version__, _cpu_signature()]
+    key = hashlib.sha256("\n".join(parts).encode()).hexdigest()[:16]
+    root = Path(os.environ.get("EVICT3R_KERNEL_CACHE", Path.home() / ".cache" / "evict3r_jax" / "kernels"))
+    return root.expanduser() / f"cpu_attention-{key}.so"
+
+
+def _build(compiler: str, destination: Path) -> None:
+    destination.parent.mkdir(parents=True, exist_ok=True)
+    # Compile to a private name and rename: concurrent processes never load a half-written library.
+    fd, staging = tempfile.mkstemp(suffix=".so", dir=destination.parent)
+    os.close(fd)
+    try:
+        cmd = [compiler, *FLAGS, "-I", jax.ffi.include_dir(), str(SOURCE), "-o", staging, "-lpthread"]
+        result = subprocess.run(cmd, capture_output=True, text=True)
+        if result.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n{result.stderr[-2000:]}")
+        os.replace(staging, destination)
+    finally:
+        if os.path.exists(staging):
+            os.unlink(staging)
+
+
+@functools.cache
+def _load() -> str | None:
+    """Build (once) and register the kernel; the reason it is unavailable, or None when it is registered."""
+    if os.environ.get("EVICT3R_CPU_KERNEL", "1") == "0":
+        return "turned off by EVICT3R_CPU_KERNEL=0"
+    compiler = shutil.which(os.environ.get("CXX", "g++"))
+    if compiler is None:
+        return "no C++ compiler on the PATH (set CXX)"
+    try:
+        path = _library_path(compiler)
+        if not path.exists():
+            logger.info("building the CPU attention kernel into %s", path)
+            _build(compiler, path)
+        library = ctypes.cdll.LoadLibrary(str(path))
+        jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(library.Evict3rCacheAttention), platform="cpu")
+    except (OSError, RuntimeError, subprocess.SubprocessError) as error:
+        logger.warning("CPU attention kernel unavailable, using the XLA blocked attention: %s", error)
+        return str(error)
+    return None
+
+
+def unavailable_reason() -> str | None:
+    return _load()
+
+
+def available(head_dim: int, dtype) -> bool:
+    """Whether the kernel can run this attention (and is built and registered)."""
+    return head_dim in HEAD_DIMS and jnp.dtype(dtype) == jnp.float32 and _load() is None
+
+
+def _threads() -> int:
+    value = os.environ.get("EVICT3R_CPU_THREADS", "0")
+    try:
+        return max(0, int(value))
+    except ValueError:
+        raise ValueError(f"EVICT3R_CPU_THREADS must be a whole number, got {value!r}") from None
+
+
+def _call(q, k, v, allowed, *, with_key_totals: bool):
+    c = k.shape[1]
+    out_types = (jax.ShapeDtypeStruct(q.shape, jnp.float32),
+                 jax.ShapeDtypeStruct((c if with_key_totals else 0,), jnp.float32))
+    out, totals = jax.ffi.ffi_call(TARGET, out_types)(
+        q, k, v, allowed.astype(jnp.bool_), with_totals=with_key_totals, threads=_threads())
+    return out, (totals if with_key_totals else None)
+
+
+@functools.cache
+def _kernel_fn(with_key_totals: bool):
+    from evict3r_jax.layers import map_over_members
+
+    fn = jax.custom_batching.custom_vmap(functools.partial(_call, with_key_totals=with_key_totals))
+    fn.def_vmap(functools.partial(map_over_members, fn))  # a sweep: one call per member
+    return fn
+
+
+def cache_attention(q: Float[Array, "h m d"], k: Float[Array, "h c d"], v: Float[Array, "h c d"],
+                    allowed: Bool[Array, "c"], block: int, with_key_totals: bool):
+    """(output [h, m, d], key totals [c] or None), as layers.blocked_attention; ``block`` is unused (the
+    kernel gathers the allowed keys and works in its own chunks). Inference only: no derivative."""
+    del block
+    if not available(q.shape[-1], q.dtype):
+        raise ValueError(f"the CPU attention kernel cannot run head dimension {q.shape[-1]} in {q.dtype} "
+                         f"({unavailable_reason() or 'f32 and head dimension in ' + str(HEAD_DIMS) + ' only'})")
+    return _kernel_fn(with_key_totals)(q, k, v, allowed)

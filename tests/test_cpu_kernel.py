@@ -1,0 +1,121 @@
+"""The C++ CPU cache attention (kernels/cpu_attention.cc via the XLA FFI) against ``layers.blocked_attention``."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from evict3r_jax import cache, layers
+from evict3r_jax.kernels import cpu_attention
+
+pytestmark = pytest.mark.skipif(cpu_attention.unavailable_reason() is not None,
+                                reason=f"CPU kernel not built: {cpu_attention.unavailable_reason()}")
+
+_blocked = jax.jit(layers.blocked_attention, static_argnums=(4, 5))
+_kernel = jax.jit(cpu_attention.cache_attention, static_argnums=(4, 5))
+
+
+def _inputs(h, m, c, d, frac, seed=0):
+    rng = np.random.default_rng(seed)
+    q, k, v = (jnp.asarray(rng.normal(size=s) * 1.5, jnp.float32) for s in ((h, m, d), (h, c, d), (h, c, d)))
+    allowed = rng.uniform(size=c) < frac
+    return q, k, v, jnp.asarray(allowed)
+
+
+def _rel(got, want):
+    got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
+    return float(np.abs(got - want).max() / max(np.abs(want).max(), 1e-30))
+
+
+# Head sizes of every kernel instance; query counts off the 8-row strips and 64-row tiles; valid key counts off
+# the 32-column groups and 256-key chunks (1024 keys at 0.45 leave ~460, a partial chunk and group).
+@pytest.mark.parametrize("h,m,c,d,frac", [(2, 37, 256, 16, 0.6), (3, 70, 1024, 32, 0.45), (2, 129, 512, 64, 1.0),
+                                          (1, 9, 256, 128, 0.3)])
+def test_matches_blocked_attention(h, m, c, d, frac):
+    q, k, v, allowed = _inputs(h, m, c, d, frac)
+    for with_totals in (True, False):
+        out, tot = _kernel(q, k, v, allowed, 256, with_totals)
+        ref_out, ref_tot = _blocked(q, k, v, allowed, 256, with_totals)
+        assert out.shape == (h, m, d) and out.dtype == jnp.float32
+        assert _rel(out, ref_out) < 1e-5
+        if with_totals:
+            assert tot.shape == (c,) and _rel(tot, ref_tot) < 1e-5
+            assert np.all(np.asarray(tot)[~np.asarray(allowed)] == 0.0)   # not-allowed keys: exactly 0
+            np.testing.assert_allclose(float(tot.sum()), m, rtol=1e-5)     # every query row sums to 1
+        else:
+            assert tot is None
+
+
+def test_no_allowed_key_gives_zero():
+    q, k, v, _ = _inputs(2, 20, 256, 32, 0.0)
+    out, tot = _kernel(q, k, v, jnp.zeros((256,), bool), 256, True)
+    assert np.all(np.asarray(out) == 0.0) and np.all(np.asarray(tot) == 0.0)
+
+
+def test_one_allowed_key_copies_its_value():
+    q, k, v, _ = _inputs(2, 11, 256, 16, 0.0)
+    allowed = jnp.zeros((256,), bool).at[77].set(True)
+    out, tot = _kernel(q, k, v, allowed, 256, True)
+    np.testing.assert_allclose(np.asarray(out), np.broadcast_to(np.asarray(v)[:, 77:78], out.shape), rtol=1e-6)
+    assert float(tot[77]) == pytest.approx(11.0) and float(jnp.abs(tot).sum()) == pytest.approx(11.0)
+
+
+def test_vmap_over_budgets_equals_loop():
+    """A sweep: each member's mask, shared q/k/v; the batching rule calls the kernel once per member."""
+    q, k, v, _ = _inputs(2, 30, 512, 32, 1.0)
+    rng = np.random.default_rng(3)
+    masks = jnp.asarray(rng.uniform(size=(3, 512)) < np.array([[0.9], [0.4], [0.05]]))
+    out, tot = jax.jit(jax.vmap(lambda a: cpu_attention.cache_attention(q, k, v, a, 256, True)))(masks)
+    for i in range(3):
+        ref_out, ref_tot = _blocked(q, k, v, masks[i], 256, True)
+        assert _rel(out[i], ref_out) < 1e-5 and _rel(tot[i], ref_tot) < 1e-5
+
+
+def test_auto_falls_back_where_the_kernel_cannot_run():
+    """Head size 24 and bf16 are not kernel instances: "auto" takes the blocked attention, "cpu" says why."""
+    q, k, v, allowed = _inputs(2, 5, 256, 24, 0.7)
+    auto = cache.cache_attention_fn("auto")
+    out, _ = jax.jit(auto, static_argnums=(4, 5))(q, k, v, allowed, 256, True)
+    ref, _ = _blocked(q, k, v, allowed, 256, True)
+    np.testing.assert_array_equal(np.asarray(out), np.asarray(ref))
+    assert not cpu_attention.available(64, jnp.bfloat16)
+    with pytest.raises(ValueError, match="head dimension 24"):
+        cpu_attention.cache_attention(q, k, v, allowed, 256, True)
+
+
+def test_threads_setting(monkeypatch):
+    q, k, v, allowed = _inputs(2, 40, 512, 32, 0.5)
+    want = _kernel(q, k, v, allowed, 256, True)
+    monkeypatch.setenv("EVICT3R_CPU_THREADS", "1")   # read at trace time: a fresh trace
+    got = jax.jit(cpu_attention.cache_attention, static_argnums=(4, 5))(q, k, v, allowed, 256, True)
+    assert _rel(got[0], want[0]) < 1e-6 and _rel(got[1], want[1]) < 1e-6
+    monkeypatch.setenv("EVICT3R_CPU_THREADS", "two")
+    with pytest.raises(ValueError, match="EVICT3R_CPU_THREADS"):
+        jax.jit(cpu_attention.cache_attention, static_argnums=(4, 5))(q, k, v, allowed, 256, False)
+
+
+def test_unavailable_reasons(monkeypatch, tmp_path):
+    """No compiler, a compiler that fails, or the kernel turned off: a reason, and "auto" uses XLA's attention."""
+    cpu_attention._load.cache_clear()
+    try:
+        monkeypatch.setenv("EVICT3R_CPU_KERNEL", "0")
+        assert "EVICT3R_CPU_KERNEL" in cpu_attention._load()
+        cpu_attention._load.cache_clear()
+        monkeypatch.delenv("EVICT3R_CPU_KERNEL")
+        monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+        assert "no C++ compiler" in cpu_attention._load()
+        cpu_attention._load.cache_clear()
+        failing = tmp_path / "cxx"
+        failing.write_text("#!/bin/sh\n[ \"$1\" = --version ] && echo fake 1.0 && exit 0\necho broken >&2; exit 1\n")
+        failing.chmod(0o755)
+        monkeypatch.setenv("CXX", str(failing))
+        monkeypatch.setenv("EVICT3R_KERNEL_CACHE", str(tmp_path / "cache"))
+        assert "broken" in cpu_attention._load()
+        assert not cpu_attention.available(32, jnp.float32)
+        assert not list((tmp_path / "cache").glob("*.so*"))   # no half-built library left behind
+    finally:
+        monkeypatch.undo()
+        cpu_attention._load.cache_clear()
+    assert cpu_attention.unavailable_reason() is None   # registered again (same target, same library)
