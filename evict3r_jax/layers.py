@@ -138,14 +138,51 @@ def attention_weights(q: Float[Array, "... h m d"], k: Float[Array, "... h c d"]
 def attend(q, k, v, allowed=None) -> Float[Array, "... h m d"]:
     """Softmax attention with the [..., m, c] scores materialised (short key axes: frames, DINO, camera).
 
-    On GPU an unmasked call goes to ``jax.nn.dot_product_attention`` (cuDNN's fused kernel where the dtype
-    allows); on CPU the einsum/softmax form, which XLA fuses into one kernel and which measured faster there
-    than dot_product_attention's XLA lowering (22 vs 57 ms for 6 heads x 1041 tokens on one core).
+    An unmasked call goes, on GPU, to ``jax.nn.dot_product_attention`` (cuDNN's fused kernel where the dtype
+    allows) and, on CPU, to the C++ kernel of ``kernels.cpu_attention`` where it can run (f32, its head sizes, a
+    compiler present). Otherwise the einsum/softmax form, which XLA fuses; on CPU it measured faster than
+    dot_product_attention's XLA lowering (22 vs 57 ms for 6 heads x 1041 tokens on one core).
     """
-    if allowed is None and jax.default_backend() == "gpu" and q.ndim >= 3:
-        return fused_attention(q, k, v)
+    if allowed is None and q.ndim >= 3:
+        if jax.default_backend() == "gpu":
+            return fused_attention(q, k, v)
+        if jax.default_backend() == "cpu" and _cpu_kernel_fits(q, k, v):
+            return _cpu_kernel_attention(q, k, v)
+    return _materialised_attention(q, k, v, allowed)
+
+
+def _materialised_attention(q, k, v, allowed=None):
     w = attention_weights(q, k, allowed).astype(v.dtype)
     return jnp.einsum("...mc,...cd->...md", w, v)
+
+
+def _cpu_kernel_fits(q, k, v) -> bool:
+    from evict3r_jax.kernels import cpu_attention
+
+    same_lead = q.shape[:-2] == k.shape[:-2] == v.shape[:-2] and k.shape[-1] == v.shape[-1] == q.shape[-1]
+    f32 = all(x.dtype == jnp.float32 for x in (q, k, v))
+    return same_lead and f32 and cpu_attention.available(q.shape[-1], q.dtype)
+
+
+@jax.custom_vjp
+def _cpu_kernel_attention(q, k, v):
+    """Unmasked attention through the C++ CPU kernel (kernels/cpu_attention), 1.4-2x faster than XLA's form on
+    the frame and DINOv2 blocks; its derivative is that of the materialised form (recomputed), so training is
+    unaffected."""
+    from evict3r_jax.kernels import cpu_attention
+
+    return cpu_attention.attention(q, k, v)
+
+
+def _cpu_kernel_fwd(q, k, v):
+    return _cpu_kernel_attention(q, k, v), (q, k, v)
+
+
+def _cpu_kernel_bwd(residuals, g):
+    return jax.vjp(_materialised_attention, *residuals)[1](g)
+
+
+_cpu_kernel_attention.defvjp(_cpu_kernel_fwd, _cpu_kernel_bwd)
 
 
 def fused_attention(q: Float[Array, "... h m d"], k: Float[Array, "... h c d"],

@@ -119,3 +119,22 @@ def test_unavailable_reasons(monkeypatch, tmp_path):
         monkeypatch.undo()
         cpu_attention._load.cache_clear()
     assert cpu_attention.unavailable_reason() is None   # registered again (same target, same library)
+
+
+def test_unmasked_attend_uses_the_kernel_and_keeps_the_xla_derivative():
+    """layers.attend without a mask (frame, DINOv2 blocks) on CPU: the kernel's output, XLA's gradient."""
+    rng = np.random.default_rng(4)
+    q, k, v = (jnp.asarray(rng.normal(size=(2, 3, 45, 32)), jnp.float32) for _ in range(3))  # [batch, h, n, d]
+    jaxpr = str(jax.make_jaxpr(layers.attend)(q, k, v))
+    assert cpu_attention.TARGET in jaxpr
+    want = layers._materialised_attention(q, k, v)
+    assert _rel(jax.jit(layers.attend)(q, k, v), want) < 1e-5
+    loss = lambda f: lambda *a: jnp.sum(jnp.sin(f(*a)))  # noqa: E731
+    got = jax.grad(loss(layers.attend), argnums=(0, 1, 2))(q, k, v)
+    ref = jax.grad(loss(layers._materialised_attention), argnums=(0, 1, 2))(q, k, v)
+    for g, r in zip(got, ref):
+        assert _rel(g, r) < 1e-4
+    # Masked calls, other head sizes and bf16 keep the materialised form.
+    assert cpu_attention.TARGET not in str(jax.make_jaxpr(layers.attend)(q, k, v, jnp.ones((45, 45), bool)))
+    q24 = jnp.ones((1, 2, 5, 24))
+    assert cpu_attention.TARGET not in str(jax.make_jaxpr(layers.attend)(q24, q24, q24))

@@ -96,11 +96,13 @@ def heavy_ops(jaxpr, multiplicity: int = 1, found: dict | None = None) -> dict:
 
 
 def _cpu_kernel_as_blocked(eqn):
-    """The C++ cache attention counted as the blocked attention it replaces (the same matmuls over every
-    block of the capacity), so FLOPs and own-shape rates compare with the XLA form."""
+    """The C++ attention counted as the XLA form it replaces (over the cache: the blocked attention's matmuls
+    over every block of the capacity), so FLOPs and own-shape rates compare with that form."""
     q, k, v, allowed = (jax.ShapeDtypeStruct(x.aval.shape, x.aval.dtype) for x in eqn.invars)
     with_totals = dict(eqn.params["attributes"])["with_totals"]
     block = cache.attention_block(k.shape[1], cache.ATTENTION_BLOCK)
+    if k.shape[1] % block:  # an unmasked frame/DINOv2 attention (layers.attend): the materialised form
+        return jax.make_jaxpr(layers._materialised_attention)(q, k, v)
     return jax.make_jaxpr(lambda *xs: layers.blocked_attention(*xs, block, with_totals))(q, k, v, allowed)
 
 

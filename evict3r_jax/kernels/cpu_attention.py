@@ -137,3 +137,14 @@ def cache_attention(q: Float[Array, "h m d"], k: Float[Array, "h c d"], v: Float
         raise ValueError(f"the CPU attention kernel cannot run head dimension {q.shape[-1]} in {q.dtype} "
                          f"({unavailable_reason() or 'f32 and head dimension in ' + str(HEAD_DIMS) + ' only'})")
     return _kernel_fn(with_key_totals)(q, k, v, allowed)
+
+
+def attention(q: Float[Array, "... h m d"], k: Float[Array, "... h c d"],
+              v: Float[Array, "... h c d"]) -> Float[Array, "... h m d"]:
+    """Unmasked attention (every key allowed, no statistic): leading axes and heads are independent, so they
+    are folded into the kernel's head axis. Use ``layers.attend``, which adds the derivative."""
+    m, d = q.shape[-2:]
+    c = k.shape[-2]
+    out, _ = _kernel_fn(False)(q.reshape(-1, m, d), k.reshape(-1, c, d), v.reshape(-1, c, d),
+                               jnp.ones((c,), jnp.bool_))
+    return out.reshape(q.shape)
