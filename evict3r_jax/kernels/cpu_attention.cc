@@ -25,6 +25,7 @@
 #include <cstdint>
 #include <cstring>
 #include <limits>
+#include <mutex>
 #include <thread>
 #include <vector>
 
@@ -164,7 +165,8 @@ int default_threads() {
 
 inline int64_t round_up(int64_t x, int64_t to) { return (x + to - 1) / to * to; }
 
-// Packed operands, grown and reused across calls (fresh pages every call would cost page faults per layer).
+// Packed operands, grown and reused across calls (fresh pages every call would cost page faults per layer);
+// at most about twice one layer's allowed keys and values.
 struct Scratch {
   std::vector<float> qt, kp, vc, lse;
   std::vector<int32_t> idx;
@@ -173,7 +175,12 @@ struct Scratch {
 template <int D>
 void attention(const float* q, const float* k, const float* v, const bool* allowed, int64_t h, int64_t m,
                int64_t c, bool with_totals, int threads, float* out, float* totals) {
-  static thread_local Scratch scratch;
+  // One scratch for the process (calls come one at a time from the step); a concurrent call gets its own.
+  static std::mutex shared_lock;
+  static Scratch shared;
+  std::unique_lock<std::mutex> hold(shared_lock, std::try_to_lock);
+  Scratch own;
+  Scratch& scratch = hold.owns_lock() ? shared : own;
   std::vector<int32_t>& idx = scratch.idx;
   idx.clear();
   for (int64_t j = 0; j < c; ++j)
