@@ -103,6 +103,37 @@ def test_orbax_round_trip_restores_against_abstract_target(tmp_path, tiny_sd):
     assert all(x.sharding.device_set == {jax.devices()[0]} for x in jax.tree_util.tree_leaves(restored))
 
 
+def test_checkpoint_in_parts_round_trips_and_older_single_item_ones_still_load(tmp_path, tiny_sd):
+    """Saved in parts (bounded orbax staging): many small parts restore the same tree; a checkpoint of the
+    earlier single-item layout loads too; a parts list that misses a leaf is refused by name."""
+    import json
+
+    import orbax.checkpoint as ocp
+
+    from weights_convert import checkpoint
+
+    cfg, sd = tiny_sd
+    params, _ = convert_state_dict(sd, cfg)
+    save_checkpoint(tmp_path / "parts", params, cfg, part_bytes=4096)
+    parts = json.loads((tmp_path / "parts" / checkpoint.PARTS_FILE).read_text())["parts"]
+    assert len(parts) > 3 and sum(map(len, parts)) == len(jax.tree_util.tree_leaves(params))
+    legacy = tmp_path / "legacy"
+    legacy.mkdir()
+    with ocp.Checkpointer(ocp.StandardCheckpointHandler()) as ckpt:
+        ckpt.save(legacy / checkpoint.PARAMS_DIR, args=ocp.args.StandardSave(params))
+    (legacy / checkpoint.CONFIG_FILE).write_text(json.dumps(checkpoint.config_to_dict(cfg)))
+    for directory in (tmp_path / "parts", legacy):
+        restored, cfg2 = load_checkpoint(directory)
+        assert cfg2 == cfg
+        assert jax.tree_util.tree_structure(restored) == jax.tree_util.tree_structure(params)  # int keys stay ints
+        for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(restored)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    dropped = parts[0].pop(0)
+    (tmp_path / "parts" / checkpoint.PARTS_FILE).write_text(json.dumps({"parts": parts}))
+    with pytest.raises(ValueError, match="missing .*" + ".".join(map(str, dropped))):
+        load_checkpoint(tmp_path / "parts")
+
+
 def test_pth_and_safetensors_files_load_to_the_same_params(tmp_path, tiny_sd):
     torch = pytest.importorskip("torch")
     from safetensors.numpy import save_file

@@ -16,8 +16,7 @@ from pathlib import Path
 
 from evict3r_jax import config as config_lib
 from weights_convert.checkpoint import save_checkpoint
-from weights_convert.convert import (ConversionError, ConversionReport, convert_state_dict, load_torch_state_dict, plan,
-                                     to_device)
+from weights_convert.convert import ConversionError, ConversionReport, convert_state_dict, load_torch_state_dict, plan
 
 REPORT_ITEMS_SHOWN = 12
 
@@ -133,6 +132,7 @@ def convert_file(source: str | os.PathLike, destination: str | os.PathLike, pres
     except ValueError as error:
         raise ConversionError(f"option --preset: {error}") from None
     params, report = convert_torch_file(source, cfg, list_all)
-    # Leaf by leaf onto the device first: orbax saves device arrays without an extra host copy of the tree.
-    save_checkpoint(destination, to_device(params), cfg)
+    # The host (numpy) tree, in parts: measured on a random streamvggt_1b (4.68 GiB), saving it peaked at 6.33 GiB
+    # against 8.10 for the same parts as device arrays (and 9.26 for device arrays in one orbax item).
+    save_checkpoint(destination, params, cfg)
     return report

@@ -218,10 +218,9 @@ def load_model(checkpoint: str | os.PathLike | None = None, preset: str | None =
     from weights_convert.convert import to_device
     from weights_convert.files import describe_report, report_dict
 
-    params = to_device(params)  # leaf by leaf: host and device never both hold the whole tree
-
     logger.info("%s", describe_report(report))
-    _cache_conversion(params, cfg, entry)
+    _cache_conversion(params, cfg, entry)  # the host tree: orbax stages less for numpy leaves than device arrays
+    params = to_device(params)  # leaf by leaf: host and device never both hold the whole tree
     return LoadedModel(params, cfg, name, str(checkpoint), str(entry), conversion=report_dict(report))
 
 
