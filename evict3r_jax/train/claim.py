@@ -2,6 +2,7 @@
 generated sequences.
 
     python -m evict3r_jax.train.claim --sequences 8 --frames 64 --out runs/claim   # shipped weights
+    python -m evict3r_jax.train.claim --from runs/claim/claim.json --plot docs/claim.png   # re-plot, no run
 
 Every sequence (held-out seeds, the whole camera path over ``frames`` frames) is streamed once with the full
 cache (policy ``none``) and, per policy, once through one batched sweep of every budget P (``sweep.init_sweep`` +
@@ -120,27 +121,44 @@ def markdown_table(result: dict) -> str:
     return head + "\n".join(rows) + "\n"
 
 
-def plot(result: dict, path: Path) -> Path:
+def plot(result: dict, path: str | Path | None = None, *, title: str | None = None):
+    """Accuracy against memory: depth Abs Rel and ATE (% of the path) against the peak KV-cache MiB, one line per
+    policy (its budgets P), the full cache as a star and a dotted level. Written to ``path`` when given (Agg);
+    returns the figure. matplotlib is imported here only (an optional dependency: the test extra)."""
     import matplotlib
 
-    matplotlib.use("Agg")
+    if path is not None and "inline" not in matplotlib.get_backend():
+        matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     full = result["mean"][FULL]
+    styles = ("-", "--", ":", "-.", "-", "--")
     for ax, key, label in ((axes[0], "abs_rel", "depth Abs Rel"), (axes[1], "ate_pct_path", "ATE (% of path)")):
-        for policy in result["policies"]:
+        for i, policy in enumerate(result["policies"]):
             pts = sorted((result["mean"][f"{policy}@{p:g}"]["peak_cache_bytes"] / 2**20,
-                          result["mean"][f"{policy}@{p:g}"][key]) for p in result["fractions"])
-            ax.plot(*zip(*pts), marker="o", label=policy)
-        ax.scatter([full["peak_cache_bytes"] / 2**20], [full[key]], marker="*", s=150, c="k", label="full cache")
-        ax.set_xlabel("peak KV-cache MiB")
+                          result["mean"][f"{policy}@{p:g}"][key], p) for p in result["fractions"])
+            ax.plot([x for x, _, _ in pts], [y for _, y, _ in pts], marker="o", ls=styles[i % len(styles)],
+                    label=policy)
+            if i == 0:
+                for x, y, p in pts:
+                    ax.annotate(f"P={p:g}", (x, y), textcoords="offset points", xytext=(0, 6), fontsize=7,
+                                ha="center")
+        ax.axhline(full[key], color="k", ls=":", lw=1)
+        ax.scatter([full["peak_cache_bytes"] / 2**20], [full[key]], marker="*", s=150, c="k", zorder=3,
+                   label="full cache")
+        ax.set_xlabel("peak KV-cache MiB (all layers)")
         ax.set_ylabel(label)
+        ax.set_xlim(left=0)
     axes[0].legend(fontsize=8)
-    fig.suptitle(f"{result['sequences']} held-out generated sequences x {result['frames']} frames")
+    w, h = result["size"]
+    fig.suptitle(title or f"{result['sequences']} held-out generated sequences x {result['frames']} frames at "
+                          f"{w}x{h}: accuracy against cache memory")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    return path
+    if path is not None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=110)
+    return fig
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -153,24 +171,46 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--size", default="112,84")
     p.add_argument("--policies", default=",".join(POLICIES))
     p.add_argument("--fractions", default=",".join(f"{f:g}" for f in FRACTIONS))
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", default=None, help="folder for claim.json, claim.md and claim.png")
+    p.add_argument("--plot", default=None,
+                   help="write the plot (accuracy against peak cache memory per policy) here too (needs matplotlib)")
+    p.add_argument("--no-plot", action="store_true", help="no claim.png in --out")
+    p.add_argument("--from", dest="from_json", default=None,
+                   help="a claim.json of an earlier run: print its table and plot it, measuring nothing")
     args = p.parse_args(argv)
-    from evict3r_jax import config, pretrained
-
-    if args.params is None:
-        cfg, params = pretrained.load_pretrained()
+    if args.from_json is None and args.out is None:
+        p.error("--out is required (unless --from re-plots an earlier run)")
+    if args.from_json is not None:
+        result = json.loads(Path(args.from_json).read_text())
     else:
-        cfg = config.preset(args.preset)
-        params = pretrained.load_params(args.params, cfg)
-    result = run_claim(params, cfg, n_sequences=args.sequences, n_frames=args.frames,
-                       size=tuple(int(v) for v in args.size.split(",")), policies=args.policies.split(","),
-                       fractions=[float(f) for f in args.fractions.split(",")])
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "claim.json").write_text(json.dumps(result, indent=1))
-    (out / "claim.md").write_text(markdown_table(result))
-    plot(result, out / "claim.png")
+        from evict3r_jax import config, pretrained
+
+        if args.params is None:
+            cfg, params = pretrained.load_pretrained()
+        else:
+            cfg = config.preset(args.preset)
+            params = pretrained.load_params(args.params, cfg)
+        result = run_claim(params, cfg, n_sequences=args.sequences, n_frames=args.frames,
+                           size=tuple(int(v) for v in args.size.split(",")), policies=args.policies.split(","),
+                           fractions=[float(f) for f in args.fractions.split(",")])
+    plots = []
+    if args.out is not None:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        if args.from_json is None:
+            (out / "claim.json").write_text(json.dumps(result, indent=1))
+        (out / "claim.md").write_text(markdown_table(result))
+        plots += [] if args.no_plot else [out / "claim.png"]
+    plots += [] if args.plot is None else [Path(args.plot)]
     print(markdown_table(result))
+    for path in plots:
+        try:
+            plot(result, path)
+        except ImportError as err:   # the measurement is saved; the plot needs the optional matplotlib
+            saved = args.from_json or Path(args.out) / "claim.json"
+            print(f"no plot ({err}): pip install matplotlib, then --from {saved} --plot FILE", file=sys.stderr)
+            return 1
+        print(f"plot: {path}")
     return 0
 
 
