@@ -1,5 +1,7 @@
 """Training: the losses against upstream's (goldens made by tests/golden/train/make_loss_goldens.py), the train
-step lowers the loss, a resumed run equals an uninterrupted one, and the shipped weights load and beat random ones."""
+step lowers the loss, a resumed run equals an uninterrupted one, the shipped weights load and beat random ones,
+the fine-tuning path of the large preset (converted checkpoint, --init, --freeze) at small sizes, and the claim
+driver's table and plot."""
 
 import json
 from pathlib import Path
@@ -124,3 +126,84 @@ def test_claim_table_runs_every_policy_at_a_tiny_size():
     full, small = result["mean"]["none"], result["mean"]["evict3r@0.2"]
     assert full["agreement"] == 0.0 and small["peak_cache_bytes"] < full["peak_cache_bytes"]
     assert "| evict3r | 0.2 |" in claim.markdown_table(result)
+
+
+def _upstream_layout_1b_shaped():
+    """streamvggt_1b's structure shrunk (DINOv2-register encoder, frame/global blocks, camera, DPT and track heads:
+    the same params tree, ranks included) with an upstream-keyed state dict for it: the tiny_dino golden's
+    weights and the track_dino golden's track head (tests/golden/, made by the upstream torch code)."""
+    import goldens
+    from test_track_parity import track_config
+
+    folder = Path(goldens.GOLDEN_DIR) / "track"
+    meta = json.loads((folder / "track_dino.json").read_text())
+    base_cfg, sd, _, _ = goldens.load(meta["base_model"]["config"])
+    sd.update({k[3:]: v for k, v in np.load(folder / "track_dino.npz").items() if k.startswith("sd/")})
+    return base_cfg.replace(with_track_head=True, track=track_config(meta["track_head"])), sd
+
+
+def test_fine_tuning_the_large_path_at_a_small_size(tmp_path, monkeypatch):
+    """What `evict3r-jax train --preset streamvggt_1b --init ckpt/streamvggt_1b --freeze encoder` does, on a
+    config of the 1B preset's structure: convert an upstream-layout state dict, save it as a converted checkpoint,
+    start from it, 3 steps with the encoder frozen: the encoder stays bit-identical, what the loss reaches moves."""
+    from weights_convert import convert_state_dict, save_checkpoint
+
+    cfg, sd = _upstream_layout_1b_shaped()
+    big = config.streamvggt_1b()
+    assert (cfg.patch_embed, cfg.with_track_head) == (big.patch_embed, big.with_track_head) == ("dinov2", True)
+    assert (jax.tree_util.tree_structure(model.abstract_params(cfg))
+            == jax.tree_util.tree_structure(model.abstract_params(big)))
+    converted, report = convert_state_dict(sd, cfg)
+    assert report.ok and not report.skipped, report.summary()
+    save_checkpoint(tmp_path / "ckpt", converted, cfg)
+    restored = pretrained.load_params(tmp_path / "ckpt", cfg)                 # what --init reads
+    assert jax.tree_util.tree_structure(restored) == jax.tree_util.tree_structure(converted), \
+        "the converted checkpoint restores to another params tree than the model's"
+    monkeypatch.setitem(config.PRESETS, "shrunk_1b", lambda: cfg)
+
+    out = tmp_path / "run"
+    result = trainer.train(trainer.TrainOptions(
+        preset="shrunk_1b", init=str(tmp_path / "ckpt"), freeze=("encoder",), steps=3, batch=1, frames=2,
+        size=(56, 42), lr=1e-3, warmup=0, fit=False, checkpoint_every=3, log_every=1, progress=False,
+        out=str(out)))
+    assert result["step"] == 3
+    logged = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in logged] == [1, 2, 3]
+    assert all(np.isfinite(r["loss"]) and r["skipped_steps"] == 0 for r in logged), logged
+
+    start = jax.tree_util.tree_flatten_with_path(converted)[0]
+    after = jax.tree_util.tree_leaves(result["params"])
+    moved = {}
+    for (path, a), b in zip(start, after):
+        name = trainer._path_name(path)
+        a, b = np.asarray(a), np.asarray(b)
+        if name.startswith("aggregator/patch_embed/"):
+            np.testing.assert_array_equal(a, b, err_msg=name)     # frozen: bit for bit
+        elif not name.startswith("track_head/"):                   # the loss has no track term (upstream's)
+            moved[name] = not np.array_equal(a, b)
+    assert sum(n.startswith("aggregator/patch_embed/") for n in map(trainer._path_name, (p for p, _ in start))) > 10
+    assert all(moved.values()), [n for n, m in moved.items() if not m]
+
+
+def test_claim_replots_a_finished_run_without_measuring(tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    from evict3r_jax.train import claim
+
+    def metrics(abs_rel, mib):
+        return {"abs_rel": abs_rel, "delta_1.25": 0.7, "ate_pct_path": 10.0 + abs_rel, "acc": 0.5, "comp": 0.5,
+                "agreement": 0.0, "peak_cache_bytes": int(mib * 2**20)}
+
+    mean = {"none": metrics(0.30, 2.0), **{f"{p}@{f:g}": metrics(0.30 + f / 10, 2.0 * f)
+                                           for p in ("evict3r", "window") for f in (0.5, 0.2)}}
+    result = {"sequences": 1, "frames": 8, "size": [112, 84], "fractions": [0.5, 0.2],
+              "policies": ["evict3r", "window"], "mean": mean}
+    (tmp_path / "claim.json").write_text(json.dumps(result))
+    assert claim.main(["--from", str(tmp_path / "claim.json"), "--plot", str(tmp_path / "fig" / "claim.png"),
+                       "--out", str(tmp_path / "again")]) == 0
+    assert "| window | 0.2 |" in capsys.readouterr().out
+    for png in (tmp_path / "fig" / "claim.png", tmp_path / "again" / "claim.png"):
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (tmp_path / "again" / "claim.md").read_text() == claim.markdown_table(result)
+    assert not (tmp_path / "again" / "claim.json").exists()
+    with pytest.raises(SystemExit):
+        claim.main([])                              # neither --out nor --from

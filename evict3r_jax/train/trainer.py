@@ -138,11 +138,21 @@ def loss_fn(params: dict, batch: dict, cfg: config.ModelConfig, scale_anchor: fl
 
 
 def make_train_step(cfg: config.ModelConfig, optimizer: optax.GradientTransformation, scale_anchor: float = 0.0,
-                    fit: bool = True):
-    """jit-compiled ``(params, opt_state, batch) -> (params, opt_state, metrics)``; params and state donated."""
+                    fit: bool = True, freeze=()):
+    """jit-compiled ``(params, opt_state, batch) -> (params, opt_state, metrics)``; params and state donated.
+    The ``freeze`` groups (as for make_optimizer) enter the loss through ``stop_gradient``: no backward pass runs
+    into them and their gradients are zeros, so a frozen encoder keeps neither activations nor gradients for
+    it (``grad_norm`` is the norm of the trained parameters' gradients)."""
+    prefixes = freeze_prefixes(freeze)
+
+    def frozen_loss(params, batch):
+        if prefixes:
+            params = jax.tree_util.tree_map_with_path(
+                lambda path, x: jax.lax.stop_gradient(x) if _path_name(path).startswith(prefixes) else x, params)
+        return loss_fn(params, batch, cfg, scale_anchor, fit)
 
     def step(params, opt_state, batch):
-        (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, cfg, scale_anchor, fit)
+        (loss, terms), grads = jax.value_and_grad(frozen_loss, has_aux=True)(params, batch)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
         return params, opt_state, {"loss": loss, **terms, "grad_norm": optax.global_norm(grads),
@@ -154,7 +164,7 @@ def make_train_step(cfg: config.ModelConfig, optimizer: optax.GradientTransforma
 @functools.lru_cache(maxsize=8)
 def _compiled_step(cfg: config.ModelConfig, opts: TrainOptions):
     optimizer = make_optimizer(opts, model.abstract_params(cfg))
-    return optimizer, make_train_step(cfg, optimizer, opts.scale_anchor, opts.fit)
+    return optimizer, make_train_step(cfg, optimizer, opts.scale_anchor, opts.fit, opts.freeze)
 
 
 def compiled_step(cfg: config.ModelConfig, opts: TrainOptions):
@@ -164,10 +174,17 @@ def compiled_step(cfg: config.ModelConfig, opts: TrainOptions):
                                                             for f in CADENCE_FIELDS}))
 
 
+def _tree_bytes(tree) -> int:
+    return int(sum(np.prod(x.shape, dtype=np.int64) * np.dtype(x.dtype).itemsize
+                   for x in jax.tree_util.tree_leaves(tree)))
+
+
 def step_memory(opts: TrainOptions) -> dict[str, int]:
     """What XLA's compiled train step of these options needs, without allocating anything: bytes of the
     arguments (params, optimizer state, batch), outputs, and temporaries (activations kept for the backward
-    pass), from ``memory_analysis()`` of the compiled step on the default backend."""
+    pass), from ``memory_analysis()`` of the compiled step on the default backend. ``alias_bytes``: outputs that
+    reuse a donated argument's buffer (params and optimizer state); ``peak_bytes`` = arguments + outputs - aliased +
+    temporaries, what the step holds at once. Also the shares of the arguments: params, optimizer state, batch."""
     cfg = config.preset(opts.preset)
     abstract = model.abstract_params(cfg)
     optimizer = make_optimizer(opts, abstract)
@@ -178,11 +195,20 @@ def step_memory(opts: TrainOptions) -> dict[str, int]:
              "world_points": jax.ShapeDtypeStruct((b, s, height, width, 3), jnp.float32),
              "valid": jax.ShapeDtypeStruct((b, s, height, width), jnp.bool_),
              "pose_enc": jax.ShapeDtypeStruct((b, s, 9), jnp.float32)}
-    step = make_train_step(cfg, optimizer, opts.scale_anchor, opts.fit)
-    compiled = step.lower(abstract, jax.eval_shape(optimizer.init, abstract), batch).compile()
+    step = make_train_step(cfg, optimizer, opts.scale_anchor, opts.fit, opts.freeze)
+    opt_state = jax.eval_shape(optimizer.init, abstract)
+    compiled = step.lower(abstract, opt_state, batch).compile()
     stats = compiled.memory_analysis()
-    return {"argument_bytes": int(stats.argument_size_in_bytes), "output_bytes": int(stats.output_size_in_bytes),
-            "temp_bytes": int(stats.temp_size_in_bytes), "parameters": model.count_params(abstract)}
+    labels = jax.tree_util.tree_leaves(param_labels(abstract, opts.freeze))
+    trainable = sum(int(np.prod(x.shape)) for x, label in zip(jax.tree_util.tree_leaves(abstract), labels)
+                    if label == "train")
+    out = {"argument_bytes": int(stats.argument_size_in_bytes), "output_bytes": int(stats.output_size_in_bytes),
+           "alias_bytes": int(stats.alias_size_in_bytes), "temp_bytes": int(stats.temp_size_in_bytes),
+           "parameters": model.count_params(abstract), "trainable_parameters": trainable,
+           "params_bytes": _tree_bytes(abstract), "opt_state_bytes": _tree_bytes(opt_state),
+           "batch_bytes": _tree_bytes(batch)}
+    out["peak_bytes"] = out["argument_bytes"] + out["output_bytes"] - out["alias_bytes"] + out["temp_bytes"]
+    return out
 
 
 def initial_params(opts: TrainOptions, cfg: config.ModelConfig) -> dict:
