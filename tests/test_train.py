@@ -142,6 +142,7 @@ def _upstream_layout_1b_shaped():
     return base_cfg.replace(with_track_head=True, track=track_config(meta["track_head"])), sd
 
 
+@pytest.mark.slow  # ~100 s, most of it compiling the train step; CI keeps test_a_few_steps_lower_the_loss
 def test_fine_tuning_the_large_path_at_a_small_size(tmp_path, monkeypatch):
     """What `evict3r-jax train --preset streamvggt_1b --init ckpt/streamvggt_1b --freeze encoder` does, on a
     config of the 1B preset's structure: convert an upstream-layout state dict, save it as a converted checkpoint,
