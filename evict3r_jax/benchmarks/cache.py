@@ -645,6 +645,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--ev-only needs --ev-src")
     if not args.no_pin and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[: args.threads])  # children inherit it
+    os.environ.setdefault("EVICT3R_CPU_THREADS", str(args.threads))  # and the CPU attention kernel's threads
     result = run_all(args)
     text = format_report(result)
     print(text)

@@ -244,6 +244,15 @@ def rel_err(ours, theirs) -> float:
     return float(np.abs(ours - theirs).max() / max(np.abs(theirs).max(), 1e-30))
 
 
+def _cpu_kernel_setting() -> str:
+    if jax.default_backend() != "cpu":
+        return "not used (not a CPU backend)"
+    from evict3r_jax.kernels import cpu_attention
+
+    reason = cpu_attention.unavailable_reason()
+    return f"off ({reason})" if reason else f"on, {os.environ.get('EVICT3R_CPU_THREADS', 'all CPUs')} threads"
+
+
 def thread_settings(threads: int) -> dict:
     """What bounds the parallelism of each side (reported with the results)."""
     try:
@@ -252,7 +261,8 @@ def thread_settings(threads: int) -> dict:
         cpus = list(range(os.cpu_count() or 1))
     info = dict(cpus=cpus, xla_flags=os.environ.get("XLA_FLAGS", ""), jax_backend=jax.default_backend(),
                 jax_device=str(jax.devices()[0]),
-                matmul_precision=str(jax.config.jax_default_matmul_precision or "default"))
+                matmul_precision=str(jax.config.jax_default_matmul_precision or "default"),
+                cpu_attention_kernel=_cpu_kernel_setting())
     if "torch" in sys.modules:
         import torch
 
@@ -406,6 +416,7 @@ def main(argv: list[str] | None = None) -> int:
         # One core for both sides: XLA's intra-op pool would otherwise time-slice two threads on it. The
         # backend starts on first use, so setting the flag here (before any computation) still takes effect.
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+    os.environ.setdefault("EVICT3R_CPU_THREADS", str(args.threads))  # the CPU attention kernel's threads too
     if args.breakdown:
         return breakdown_main(args)
     result = run_benchmark(config_lib.preset(args.preset), height=args.height, width=args.width,
