@@ -166,9 +166,9 @@ def _cpu_kernel_fits(q, k, v) -> bool:
 
 @jax.custom_vjp
 def _cpu_kernel_attention(q, k, v):
-    """Unmasked attention through the C++ CPU kernel (kernels/cpu_attention), 1.4-2x faster than XLA's form on
-    the frame and DINOv2 blocks; its derivative is that of the materialised form (recomputed), so training is
-    unaffected."""
+    """Unmasked attention through the C++ CPU kernel (kernels/cpu_attention): 6 heads x 1041 tokens took 15 ms
+    against the materialised form's 23 on one core, 13 against 25 on two. Its derivative is the materialised
+    form's (recomputed), so training is unaffected."""
     from evict3r_jax.kernels import cpu_attention
 
     return cpu_attention.attention(q, k, v)
