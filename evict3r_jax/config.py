@@ -216,7 +216,16 @@ def small() -> ModelConfig:
     )
 
 
+def small_track() -> ModelConfig:
+    """``small`` with a small track head (sizes near ``tiny_track``'s): the shipped ``small_scenes_track`` weights
+    are the shipped ``small`` weights plus a track head trained on generated scenes with the rest frozen."""
+    return small().replace(with_track_head=True, track=TrackConfig(
+        features=32, out_channels=(16, 32, 64, 64), layers=(0, 1, 2, 3), corr_levels=3, hidden_size=64, depth=2,
+        num_heads=4, num_virtual_tracks=16))
+
+
 PRESETS["small"] = small
+PRESETS["small_track"] = small_track
 
 
 def preset(name: str) -> ModelConfig:

@@ -72,12 +72,30 @@ def pretrained_info(name: str = DEFAULT_NAME) -> dict:
 
 
 def load_pretrained(name: str = DEFAULT_NAME) -> tuple[config.ModelConfig, dict]:
-    """(cfg, params) of the shipped weights ``name`` (numpy float32 leaves)."""
+    """(cfg, params) of the shipped weights ``name`` (numpy float32 leaves).
+
+    Weights whose info names a ``base`` (``small_scenes_track``: a track head trained on top of ``small_scenes``)
+    ship only the parameters they add (the ``track_head`` subtree); the rest are the base weights'."""
     folder = WEIGHTS_DIR / name
     if not (folder / PARAMS_FILE).exists():
         raise FileNotFoundError(f"no shipped weights {name!r} in {WEIGHTS_DIR}")
-    cfg = config.preset(pretrained_info(name)["preset"])
-    return cfg, load_params_npz(folder / PARAMS_FILE, cfg)
+    info = pretrained_info(name)
+    cfg = config.preset(info["preset"])
+    if "base" not in info:
+        return cfg, load_params_npz(folder / PARAMS_FILE, cfg)
+    base_cfg, base = load_pretrained(info["base"])
+    if cfg.replace(with_track_head=False, track=base_cfg.track) != base_cfg:
+        raise ValueError(f"shipped weights {name!r}: base {info['base']!r} is not preset {info['preset']} "
+                         "without its track head")
+    abstract = model.abstract_params(cfg)["track_head"]
+    with np.load(folder / PARAMS_FILE) as stored:
+        head = {k.split("/", 1)[1]: stored[k] for k in stored.files if k.startswith("track_head/")}
+        extra = [k for k in stored.files if not k.startswith("track_head/")]
+    names = {_path_name(p): leaf.shape for p, leaf in jax.tree_util.tree_flatten_with_path(abstract)[0]}
+    if extra or set(head) != set(names) or any(tuple(head[k].shape) != tuple(v) for k, v in names.items()):
+        raise ValueError(f"{folder / PARAMS_FILE} does not hold exactly the track head of preset {info['preset']}")
+    track_head = jax.tree_util.tree_map_with_path(lambda p, leaf: head[_path_name(p)].astype(leaf.dtype), abstract)
+    return cfg, {**base, "track_head": track_head}
 
 
 def image_size(name: str = DEFAULT_NAME) -> tuple[int, int]:

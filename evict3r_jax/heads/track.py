@@ -368,6 +368,7 @@ def refine(p: dict, t: TrackConfig, query: dict, fmaps: Float[Array, "b s h w c"
 
     def iteration(carry, _):
         rest, feats = carry
+        rest = jax.lax.stop_gradient(rest)  # upstream detaches the coordinates at each iteration (training only)
         coords = jnp.concatenate([q_coords[:, None], rest], axis=1)                               # [b, 1 + s, n, 2]
         windows = query["windows"][:, :, None]
         if s:
