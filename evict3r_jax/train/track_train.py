@@ -53,7 +53,7 @@ import orbax.checkpoint as ocp
 
 from evict3r_jax import aggregator, config, model, pretrained, scenes, track_truth
 from evict3r_jax.heads import track
-from evict3r_jax.train import data
+from evict3r_jax.train import data, trainer
 
 logger = logging.getLogger(__name__)
 
@@ -215,14 +215,9 @@ def head_outputs(track_params: dict, frozen: dict, cfg: config.ModelConfig, imag
 
 
 # ------------------------------------------------------------------------------------------------ optimizer, step
-def _path_name(path) -> str:
-    return "/".join(str(getattr(k, "key", k)) for k in path)
-
-
-def learning_rate(opts: TrackTrainOptions) -> optax.Schedule:
-    return optax.warmup_cosine_decay_schedule(
-        init_value=0.0, peak_value=opts.lr, warmup_steps=opts.warmup,
-        decay_steps=max(opts.steps, opts.warmup + 1), end_value=opts.lr * opts.min_lr_ratio)
+# The schedule (warmup + cosine) and the parameter naming of the main trainer: the same fields of the options.
+learning_rate = trainer.learning_rate
+_path_name = trainer._path_name
 
 
 def make_optimizer(opts: TrackTrainOptions, track_params: dict) -> optax.GradientTransformation:
