@@ -42,14 +42,20 @@ def save_params_npz(path: str | os.PathLike, params: dict) -> Path:
 
 def load_params_npz(path: str | os.PathLike, cfg: config.ModelConfig) -> dict:
     """Params of ``cfg`` from an npz written by save_params_npz; missing, extra or misshapen keys are an error."""
-    abstract = model.abstract_params(cfg)
-    with np.load(path) as stored:
-        stored = {k: stored[k] for k in stored.files}
+    return _tree_from_npz(path, model.abstract_params(cfg), "this preset")
+
+
+def _tree_from_npz(path: str | os.PathLike, abstract: dict, what: str, prefix: str = "") -> dict:
+    """The leaves of ``abstract`` from the npz keys ``prefix + path``; missing, extra or misshapen keys are an error."""
+    with np.load(path) as npz:
+        stored = {k[len(prefix):]: npz[k] for k in npz.files if k.startswith(prefix)}
+        outside = [k for k in npz.files if not k.startswith(prefix)]
     names = {_path_name(p): leaf for p, leaf in jax.tree_util.tree_flatten_with_path(abstract)[0]}
-    missing, extra = sorted(set(names) - set(stored)), sorted(set(stored) - set(names))
+    missing = sorted(set(names) - set(stored))
+    extra = sorted(outside + [prefix + k for k in set(stored) - set(names)])
     wrong = sorted(k for k in set(names) & set(stored) if tuple(stored[k].shape) != tuple(names[k].shape))
     if missing or extra or wrong:
-        raise ValueError(f"{path} does not fit this preset: missing {missing[:5]}, extra {extra[:5]}, "
+        raise ValueError(f"{path} does not fit {what}: missing {missing[:5]}, extra {extra[:5]}, "
                          f"wrong shape {wrong[:5]}")
     return jax.tree_util.tree_map_with_path(lambda p, leaf: stored[_path_name(p)].astype(leaf.dtype), abstract)
 
@@ -87,14 +93,8 @@ def load_pretrained(name: str = DEFAULT_NAME) -> tuple[config.ModelConfig, dict]
     if cfg.replace(with_track_head=False, track=base_cfg.track) != base_cfg:
         raise ValueError(f"shipped weights {name!r}: base {info['base']!r} is not preset {info['preset']} "
                          "without its track head")
-    abstract = model.abstract_params(cfg)["track_head"]
-    with np.load(folder / PARAMS_FILE) as stored:
-        head = {k.split("/", 1)[1]: stored[k] for k in stored.files if k.startswith("track_head/")}
-        extra = [k for k in stored.files if not k.startswith("track_head/")]
-    names = {_path_name(p): leaf.shape for p, leaf in jax.tree_util.tree_flatten_with_path(abstract)[0]}
-    if extra or set(head) != set(names) or any(tuple(head[k].shape) != tuple(v) for k, v in names.items()):
-        raise ValueError(f"{folder / PARAMS_FILE} does not hold exactly the track head of preset {info['preset']}")
-    track_head = jax.tree_util.tree_map_with_path(lambda p, leaf: head[_path_name(p)].astype(leaf.dtype), abstract)
+    track_head = _tree_from_npz(folder / PARAMS_FILE, model.abstract_params(cfg)["track_head"],
+                                f"the track head of preset {info['preset']}", prefix="track_head/")
     return cfg, {**base, "track_head": track_head}
 
 
