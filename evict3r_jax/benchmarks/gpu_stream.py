@@ -41,6 +41,7 @@ from evict3r_jax import config as config_lib
 from evict3r_jax import eviction, layers, model, stream
 from evict3r_jax.benchmarks.streaming import random_frames
 from evict3r_jax.budgets import Budget
+from evict3r_jax.trees import tree_bytes
 
 DTYPES = {"bfloat16": jnp.bfloat16, "float32": jnp.float32}
 
@@ -90,10 +91,6 @@ def attention(mode: str):
         yield calls
     finally:
         layers.blocked_attention = reference
-
-
-def tree_bytes(tree) -> int:
-    return sum(int(x.size) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree))
 
 
 def run(args) -> dict:

@@ -12,10 +12,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 
 from evict3r_jax import config as config_lib
 from evict3r_jax import io as eio
+from evict3r_jax.trees import tree_bytes
 from evict3r_jax.runner.options import RunError, RunOptions, policy_for
 
 
@@ -149,12 +149,6 @@ def memory_limit(device) -> tuple[int | None, str]:
         except (ValueError, OSError, AttributeError):
             pass
     return None, str(device)
-
-
-def tree_bytes(tree) -> int:
-    import jax
-
-    return sum(int(np.prod(leaf.shape)) * np.dtype(leaf.dtype).itemsize for leaf in jax.tree_util.tree_leaves(tree))
 
 
 def cache_bytes_by_part(state) -> dict[str, int]:

@@ -51,7 +51,6 @@ def report(m: dict) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    d = trainer.TrainOptions()
     p = argparse.ArgumentParser(prog="python -m evict3r_jax.train.memory", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="streamvggt_1b")
@@ -59,13 +58,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=4)
     p.add_argument("--size", default="518,392", help="WIDTH,HEIGHT, multiples of 14")
     p.add_argument("--freeze", default="", help=f"as for train: {sorted(trainer.FREEZE_GROUPS)} or prefixes")
-    p.add_argument("--no-fit", action="store_true")
+    p.add_argument("--no-fit", action="store_true", help="as for train: direct regression, no scale-and-shift fit")
     p.add_argument("--json", default=None, help="also write the figures to this file")
     args = p.parse_args(argv)
     width, height = (int(v) for v in args.size.split(","))
     opts = trainer.TrainOptions(preset=args.preset, batch=args.batch, frames=args.frames, size=(width, height),
-                                freeze=tuple(f for f in args.freeze.split(",") if f), fit=not args.no_fit,
-                                scale_anchor=d.scale_anchor)
+                                freeze=tuple(f for f in args.freeze.split(",") if f), fit=not args.no_fit)
     m = measure(opts)
     print(report(m))
     if args.json:

@@ -17,7 +17,7 @@ import functools
 import json
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import jax
@@ -27,6 +27,7 @@ import optax
 import orbax.checkpoint as ocp
 
 from evict3r_jax import config, model
+from evict3r_jax.trees import tree_bytes
 from evict3r_jax.train import data, losses
 
 logger = logging.getLogger(__name__)
@@ -174,11 +175,6 @@ def compiled_step(cfg: config.ModelConfig, opts: TrainOptions):
                                                             for f in CADENCE_FIELDS}))
 
 
-def _tree_bytes(tree) -> int:
-    return int(sum(np.prod(x.shape, dtype=np.int64) * np.dtype(x.dtype).itemsize
-                   for x in jax.tree_util.tree_leaves(tree)))
-
-
 def step_memory(opts: TrainOptions) -> dict[str, int]:
     """What XLA's compiled train step of these options needs, without allocating anything: bytes of the
     arguments (params, optimizer state, batch), outputs, and temporaries (activations kept for the backward
@@ -205,8 +201,8 @@ def step_memory(opts: TrainOptions) -> dict[str, int]:
     out = {"argument_bytes": int(stats.argument_size_in_bytes), "output_bytes": int(stats.output_size_in_bytes),
            "alias_bytes": int(stats.alias_size_in_bytes), "temp_bytes": int(stats.temp_size_in_bytes),
            "parameters": model.count_params(abstract), "trainable_parameters": trainable,
-           "params_bytes": _tree_bytes(abstract), "opt_state_bytes": _tree_bytes(opt_state),
-           "batch_bytes": _tree_bytes(batch)}
+           "params_bytes": tree_bytes(abstract), "opt_state_bytes": tree_bytes(opt_state),
+           "batch_bytes": tree_bytes(batch)}
     out["peak_bytes"] = out["argument_bytes"] + out["output_bytes"] - out["alias_bytes"] + out["temp_bytes"]
     return out
 
