@@ -293,19 +293,6 @@ def _manager(out: Path, keep: int) -> ocp.CheckpointManager:
                                  options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True))
 
 
-def _check_options(opts: TrackTrainOptions, out: Path) -> None:
-    saved_path = out / "options.json"
-    current = opts.to_json()
-    if saved_path.exists():
-        saved = json.loads(saved_path.read_text())
-        differ = {k: (saved.get(k), v) for k, v in current.items()
-                  if k not in CADENCE_FIELDS and json.loads(json.dumps(v)) != saved.get(k)}
-        if differ:
-            raise ValueError(f"{out} holds a run with other options (saved, now): {differ}")
-    out.mkdir(parents=True, exist_ok=True)
-    saved_path.write_text(json.dumps(current, indent=1))
-
-
 def options_of(run: Path) -> TrackTrainOptions:
     saved = json.loads((Path(run) / "options.json").read_text())
     saved["size"] = tuple(saved["size"])
@@ -349,18 +336,13 @@ def train(opts: TrackTrainOptions) -> dict:
     if not cfg.with_track_head:
         raise ValueError(f"preset {opts.preset} has no track head")
     out = Path(opts.out)
-    _check_options(opts, out)
+    trainer.check_options(opts, out, CADENCE_FIELDS)
     optimizer, step_fn = compiled_step(cfg, opts)
     manager = _manager(out, opts.keep)
     frozen, track_params, opt_state, start = restore(opts, cfg, optimizer, manager)
     log_path = out / "metrics.jsonl"
-    if log_path.exists():
-        kept = [line for line in log_path.read_text().splitlines()
-                if line.strip() and json.loads(line).get("step", 0) <= start]
-        log_path.write_text("".join(line + "\n" for line in kept))
-        previous = json.loads(kept[-1]).get("elapsed_s", 0.0) if kept else 0.0
-    else:
-        previous = 0.0
+    kept_last = trainer.trim_log(log_path, start)
+    previous = kept_last.get("elapsed_s", 0.0) if kept_last else 0.0  # elapsed_s counts every invocation
     end = opts.steps if opts.stop_at is None else min(opts.steps, opts.stop_at)
     schedule = learning_rate(opts)
     from tqdm import tqdm

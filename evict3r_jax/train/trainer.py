@@ -221,15 +221,15 @@ def _manager(opts: TrainOptions) -> ocp.CheckpointManager:
         options=ocp.CheckpointManagerOptions(max_to_keep=opts.keep, save_interval_steps=1, create=True))
 
 
-def _check_options(opts: TrainOptions, out: Path) -> None:
-    """A resumed run must have the options that shaped its state and data (everything but the cadence)."""
+def check_options(opts, out: Path, cadence: frozenset = CADENCE_FIELDS) -> None:
+    """A resumed run must have the options that shaped its state and data (everything but the ``cadence``
+    fields), the total steps included. Writes ``out/options.json``."""
     saved_path = out / "options.json"
     current = opts.to_json()
     if saved_path.exists():
         saved = json.loads(saved_path.read_text())
-        cadence = CADENCE_FIELDS | {"steps"}
         differ = {k: (saved.get(k), v) for k, v in current.items()
-                  if k not in cadence and json.loads(json.dumps(v)) != saved.get(k)}
+                  if k not in cadence | {"steps"} and json.loads(json.dumps(v)) != saved.get(k)}
         if differ:
             raise ValueError(f"{out} holds a run with other options (saved, now): {differ}")
         if saved.get("steps") != opts.steps:
@@ -239,12 +239,14 @@ def _check_options(opts: TrainOptions, out: Path) -> None:
     saved_path.write_text(json.dumps(current, indent=1))
 
 
-def _trim_log(log_path: Path, start_step: int) -> None:
+def trim_log(log_path: Path, start_step: int) -> dict | None:
+    """Drop the metrics lines past ``start_step`` (a resumed run logs them again); the last line kept, if any."""
     if not log_path.exists():
-        return
+        return None
     kept = [line for line in log_path.read_text().splitlines()
             if line.strip() and json.loads(line).get("step", 0) <= start_step]
     log_path.write_text("".join(line + "\n" for line in kept))
+    return json.loads(kept[-1]) if kept else None
 
 
 def restore_or_init(opts: TrainOptions, cfg, optimizer, manager):
@@ -266,12 +268,12 @@ def train(opts: TrainOptions) -> dict:
     last logged metrics, the config and the step reached."""
     cfg = config.preset(opts.preset)
     out = Path(opts.out)
-    _check_options(opts, out)
+    check_options(opts, out)
     manager = _manager(opts)
     optimizer, step_fn = compiled_step(cfg, opts)
     params, opt_state, start = restore_or_init(opts, cfg, optimizer, manager)
     log_path = out / "metrics.jsonl"
-    _trim_log(log_path, start)
+    trim_log(log_path, start)
     end = opts.steps if opts.stop_at is None else min(opts.steps, opts.stop_at)
     schedule = learning_rate(opts)
     last = {}
