@@ -24,15 +24,49 @@ CAMERA_MODES = ("upstream", "per_iteration")
 
 
 
+# A bf16 cache is stored as the uint16 bits of its values. XLA's CPU backend has no bf16 scatter or slice: it
+# converted the whole [L, H, C, Dh] buffer to f32 and back around every layer's write (four passes over the
+# cache per layer), and bitcasting a bf16 buffer inside the layer loop was a full copy as well. Integer slots
+# are written in place; the bits become bf16 again only per layer slice, where attention reads them (the CPU
+# kernel takes the bits as they are).
+BITS_OF = {jnp.dtype(jnp.bfloat16): jnp.dtype(jnp.uint16)}
+VALUE_OF = {bits: value for value, bits in BITS_OF.items()}
+
+
+def storage_dtype(dtype) -> jnp.dtype:
+    """The dtype the cache keeps keys and values in, for values of ``dtype``."""
+    return BITS_OF.get(jnp.dtype(dtype), jnp.dtype(dtype))
+
+
+def value_dtype(stored_dtype) -> jnp.dtype:
+    """The dtype of the values a cache buffer of ``stored_dtype`` holds."""
+    return VALUE_OF.get(jnp.dtype(stored_dtype), jnp.dtype(stored_dtype))
+
+
+def to_storage(values: Array, stored_dtype) -> Array:
+    stored_dtype = jnp.dtype(stored_dtype)
+    values = values.astype(value_dtype(stored_dtype))
+    return jax.lax.bitcast_convert_type(values, stored_dtype) if stored_dtype in VALUE_OF else values
+
+
+def from_storage(stored: Array) -> Array:
+    return jax.lax.bitcast_convert_type(stored, VALUE_OF[stored.dtype]) if stored.dtype in VALUE_OF else stored
+
+
 @pytree_dataclass
 class KVCache:
     """Global-attention cache of every aggregator layer (L = depth, C = capacity in tokens)."""
 
-    k: Float[Array, "L H C Dh"]   # keys after k_norm and RoPE
+    k: Float[Array, "L H C Dh"]   # keys after k_norm and RoPE (bf16 ones as uint16 bits: ``storage_dtype``)
     v: Float[Array, "L H C Dh"]
     valid: Bool[Array, "L C"]
     frame_id: Int[Array, "L C"]   # stream index of the frame a slot holds, -1 when empty
     token_id: Int[Array, "L C"]   # index of the token within its frame (0 = camera token)
+
+    @property
+    def dtype(self) -> jnp.dtype:
+        """The dtype of the cached keys and values (bf16 for a cache stored as uint16 bits)."""
+        return value_dtype(self.k.dtype)
 
 
 @pytree_dataclass
@@ -67,7 +101,8 @@ def init_caches(cfg: ModelConfig, image_hw: tuple[int, int], capacity: int, came
         raise ValueError(f"camera_capacity_frames must be >= 2 (frame 0 plus the current), "
                          f"got {camera_capacity_frames}")
     L, H, Dh, C = cfg.depth, cfg.num_heads, cfg.head_dim, capacity
-    kv = KVCache(k=jnp.zeros((L, H, C, Dh), dtype), v=jnp.zeros((L, H, C, Dh), dtype),
+    stored = storage_dtype(dtype)
+    kv = KVCache(k=jnp.zeros((L, H, C, Dh), stored), v=jnp.zeros((L, H, C, Dh), stored),
                  valid=jnp.zeros((L, C), bool), frame_id=jnp.full((L, C), -1, jnp.int32),
                  token_id=jnp.full((L, C), -1, jnp.int32))
     Cc = camera_capacity_frames * cfg.camera_iterations
@@ -135,10 +170,10 @@ def cache_attention_fn(kernel: str = "auto"):
 
 
 def _cpu_attention_or_blocked(q, k, v, allowed, block: int, with_key_totals: bool):
-    """CPU "auto": decided at trace time from the operands' head size and dtype."""
+    """CPU "auto": decided at trace time from the operands' head size and dtypes."""
     from evict3r_jax.kernels import cpu_attention
 
-    if cpu_attention.available(q.shape[-1], q.dtype):
+    if all(cpu_attention.available(q.shape[-1], x.dtype) for x in (q, k, v)):
         return cpu_attention.cache_attention(q, k, v, allowed, block, with_key_totals)
     return layers.blocked_attention(q, k, v, allowed, block, with_key_totals)
 
@@ -157,14 +192,15 @@ def global_attention_over_cache(frame_index: Int[Array, ""], key_block: int, wit
         n = q.shape[-2]
         slots = free_slots(kv.valid[layer], n)
         kv = KVCache(
-            k=kv.k.at[layer, :, slots].set(jnp.swapaxes(k[0], 0, 1).astype(kv.k.dtype), mode="drop"),
-            v=kv.v.at[layer, :, slots].set(jnp.swapaxes(v[0], 0, 1).astype(kv.v.dtype), mode="drop"),
+            k=kv.k.at[layer, :, slots].set(to_storage(jnp.swapaxes(k[0], 0, 1), kv.k.dtype), mode="drop"),
+            v=kv.v.at[layer, :, slots].set(to_storage(jnp.swapaxes(v[0], 0, 1), kv.v.dtype), mode="drop"),
             valid=kv.valid.at[layer, slots].set(True, mode="drop"),
             frame_id=kv.frame_id.at[layer, slots].set(frame_index, mode="drop"),
             token_id=kv.token_id.at[layer, slots].set(jnp.arange(n, dtype=jnp.int32), mode="drop"),
         )
         capacity = kv.valid.shape[1]
-        out, totals = attention(q[0], kv.k[layer].astype(q.dtype), kv.v[layer].astype(q.dtype), kv.valid[layer],
+        # The cache in its own dtype: each attention form widens a bf16 cache where it reads it.
+        out, totals = attention(q[0], from_storage(kv.k[layer]), from_storage(kv.v[layer]), kv.valid[layer],
                                 attention_block(capacity, key_block), with_stats)
         if with_stats:
             stats = stats.at[layer].set(totals)

@@ -37,8 +37,7 @@ def patchify(p: dict, images: Float[Array, "n h w 3"], patch: int) -> Float[Arra
     n, h, w, c = images.shape
     x = images.reshape(n, h // patch, patch, w // patch, patch, c).transpose(0, 1, 3, 2, 4, 5)
     x = x.reshape(n, (h // patch) * (w // patch), patch * patch * c)
-    kernel = p["kernel"].reshape(patch * patch * c, -1)
-    return jnp.einsum("npk,kd->npd", x.astype(kernel.dtype), kernel) + p["bias"].astype(kernel.dtype)
+    return layers.linear({"kernel": p["kernel"].reshape(patch * patch * c, -1), "bias": p["bias"]}, x)
 
 
 def interpolate_pos_embed(pos_embed: Float[Array, "1 t d"], grid_hw: tuple[int, int]) -> Float[Array, "1 t2 d"]:

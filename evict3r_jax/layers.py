@@ -67,10 +67,15 @@ def stacked_blocks(n: int, dim: int, num_heads: int, mlp_ratio: float, qk_norm: 
 
 # ----------------------------------------------------------------------------------------------- forward
 def linear(p: dict, x: Float[Array, "... i"]) -> Float[Array, "... o"]:
-    """x @ kernel + bias in the kernel's dtype: bf16 kernels give bf16 matmuls (like torch autocast) while the
-    residual stream, norms and softmax stay float32."""
+    """x @ kernel + bias in the kernel's dtype. A bf16 kernel multiplies bf16 inputs with float32 accumulation
+    (the bias added in float32) and rounds the result to bf16, as torch autocast does; asking for the float32
+    accumulator is also what puts the dot on oneDNN's bf16 (AMX) path on CPU: 5-6x the f32 rate here, where a
+    dot with a bf16 result ran slower than f32. The residual stream, norms and softmax stay float32."""
     kernel = p["kernel"]
-    return jnp.einsum("...i,io->...o", x.astype(kernel.dtype), kernel) + p["bias"].astype(kernel.dtype)
+    if kernel.dtype == jnp.float32:
+        return jnp.einsum("...i,io->...o", x.astype(kernel.dtype), kernel) + p["bias"]
+    y = jnp.einsum("...i,io->...o", x.astype(kernel.dtype), kernel, preferred_element_type=jnp.float32)
+    return (y + p["bias"].astype(jnp.float32)).astype(kernel.dtype)
 
 
 def layer_norm(p: dict | None, x: Float[Array, "... d"], eps: float) -> Float[Array, "... d"]:
@@ -147,7 +152,7 @@ def attend(q, k, v, allowed=None) -> Float[Array, "... h m d"]:
         if jax.default_backend() == "gpu":
             return fused_attention(q, k, v)
         if jax.default_backend() == "cpu" and _cpu_kernel_fits(q, k, v):
-            return _cpu_kernel_attention(q, k, v)
+            return _cpu_kernel_attention(q, k, v)  # bf16 operands too, computed in f32
     return _materialised_attention(q, k, v, allowed)
 
 
@@ -160,8 +165,7 @@ def _cpu_kernel_fits(q, k, v) -> bool:
     from evict3r_jax.kernels import cpu_attention
 
     same_lead = q.shape[:-2] == k.shape[:-2] == v.shape[:-2] and k.shape[-1] == v.shape[-1] == q.shape[-1]
-    f32 = all(x.dtype == jnp.float32 for x in (q, k, v))
-    return same_lead and f32 and cpu_attention.available(q.shape[-1], q.dtype)
+    return same_lead and all(cpu_attention.available(q.shape[-1], x.dtype) for x in (q, k, v))
 
 
 @jax.custom_vjp

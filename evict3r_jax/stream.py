@@ -127,7 +127,7 @@ def step(params: dict, state: cache.StreamState, frame: Float[Array, "h w 3"], *
     h, w, _ = frame.shape
     t = state.step
     p_agg = params["aggregator"]
-    tokens = aggregator.embed_frames(p_agg, cfg, frame[None].astype(state.kv.k.dtype), (t == 0)[None])
+    tokens = aggregator.embed_frames(p_agg, cfg, frame[None].astype(state.kv.dtype), (t == 0)[None])
     n = tokens.shape[1]
     free_before = (~state.kv.valid).sum(-1)
     debug_layers = collect is not None

@@ -74,15 +74,32 @@ def test_vmap_over_budgets_equals_loop():
 
 
 def test_auto_falls_back_where_the_kernel_cannot_run():
-    """Head size 24 and bf16 are not kernel instances: "auto" takes the blocked attention, "cpu" says why."""
+    """Head size 24 is not a kernel instance (float16 is not a kernel dtype): "auto" takes the blocked attention,
+    "cpu" says why."""
     q, k, v, allowed = _inputs(2, 5, 256, 24, 0.7)
     auto = cache.cache_attention_fn("auto")
     out, _ = jax.jit(auto, static_argnums=(4, 5))(q, k, v, allowed, 256, True)
     ref, _ = _blocked(q, k, v, allowed, 256, True)
     np.testing.assert_array_equal(np.asarray(out), np.asarray(ref))
-    assert not cpu_attention.available(64, jnp.bfloat16)
+    assert not cpu_attention.available(64, jnp.float16)
     with pytest.raises(ValueError, match="head dimension 24"):
         cpu_attention.cache_attention(q, k, v, allowed, 256, True)
+
+
+def test_bf16_keys_and_values_are_widened_exactly():
+    """A bf16 cache (the bf16 mode) is widened while it is packed: the same numbers as the f32 kernel on the
+    upcast cache, bit for bit; bf16 queries come back in bf16."""
+    q, k, v, allowed = _inputs(3, 70, 300, 64, 0.7)
+    kb, vb = k.astype(jnp.bfloat16), v.astype(jnp.bfloat16)
+    out, tot = _kernel(q, kb, vb, allowed, 256, True)
+    ref_out, ref_tot = _kernel(q, kb.astype(jnp.float32), vb.astype(jnp.float32), allowed, 256, True)
+    np.testing.assert_array_equal(np.asarray(out), np.asarray(ref_out))
+    np.testing.assert_array_equal(np.asarray(tot), np.asarray(ref_tot))
+    out16, _ = _kernel(q.astype(jnp.bfloat16), kb, vb, allowed, 256, False)
+    assert out16.dtype == jnp.bfloat16 and _rel(out16.astype(jnp.float32), ref_out) < 1e-2
+    # "auto" takes the kernel for bf16 operands too (the XLA forms' bf16 batched dots are slow on CPU).
+    auto_out, _ = jax.jit(cache.cache_attention_fn("auto"), static_argnums=(4, 5))(q, kb, vb, allowed, 256, True)
+    np.testing.assert_array_equal(np.asarray(auto_out), np.asarray(out))
 
 
 def test_threads_setting(monkeypatch):

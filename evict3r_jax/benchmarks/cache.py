@@ -195,8 +195,8 @@ def child_jax(spec: dict) -> dict:
                               temp=spec["temp"], headroom=spec["headroom"])
     alloc = cache.cache_bytes(state)
     capacity = int(state.kv.valid.shape[1])
-    bps = budgets.bytes_per_slot(cfg, state.kv.k.dtype, state.eviction.cum.dtype)
-    kv_bytes_per_token = 2 * cfg.num_heads * cfg.head_dim * jnp.dtype(state.kv.k.dtype).itemsize
+    bps = budgets.bytes_per_slot(cfg, state.kv.dtype, state.eviction.cum.dtype)
+    kv_bytes_per_token = 2 * cfg.num_heads * cfg.head_dim * jnp.dtype(state.kv.dtype).itemsize
     step_fn = stream.make_step(cfg, policy=spec["policy"])
     frame0 = jax.device_put(make_frame(0, h, w, spec["seed"]))
     t0 = time.perf_counter()

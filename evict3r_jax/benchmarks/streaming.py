@@ -34,6 +34,7 @@ import time
 import types
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from evict3r_jax import config as config_lib
@@ -173,14 +174,21 @@ def random_frames(n: int, height: int, width: int, seed: int = 0) -> np.ndarray:
 
 
 def time_jax(params: dict, cfg: ModelConfig, frames: np.ndarray, camera_mode: str = "upstream",
-             repeats: int = 1) -> dict:
+             repeats: int = 1, dtype: str = "float32") -> dict:
     """Compile times and per-frame latency of the streaming step (per frame, the minimum over ``repeats``
-    streams, each from a fresh state); also the per-frame outputs (numpy)."""
+    streams, each from a fresh state); also the per-frame outputs (numpy). ``dtype="bfloat16"``: the bf16 mode
+    (``model.cast_params``: aggregator matmuls in bf16 with f32 accumulation, a bf16 KV cache)."""
+    from evict3r_jax import model as model_lib
+
     n, h, w, _ = frames.shape
+    cache_dtype = jnp.dtype(dtype)
+    if cache_dtype != jnp.float32:
+        params = model_lib.cast_params(params, cache_dtype)
     params = jax.device_put(params)
     frames_d = [jax.device_put(f) for f in frames]
     step_fn = stream.make_step(cfg, camera_mode=camera_mode)
-    state = stream.init_state(cfg, (h, w), capacity_frames=n)
+    init_state = functools.partial(stream.init_state, cfg, (h, w), capacity_frames=n, dtype=cache_dtype)
+    state = init_state()
     t0 = time.perf_counter()
     lowered = step_fn.lower(params, state, frames_d[0])
     t1 = time.perf_counter()
@@ -191,7 +199,7 @@ def time_jax(params: dict, cfg: ModelConfig, frames: np.ndarray, camera_mode: st
     t3 = time.perf_counter()
     runs, cpu = [], []
     for _ in range(repeats):
-        state = stream.init_state(cfg, (h, w), capacity_frames=n)
+        state = init_state()
         jax.block_until_ready(state)
         ms, cpu_ms, outs = [], [], []
         for f in frames_d:
@@ -207,15 +215,41 @@ def time_jax(params: dict, cfg: ModelConfig, frames: np.ndarray, camera_mode: st
                 ms=np.min(runs, axis=0).tolist(), runs_ms=runs, cpu_ms=np.min(cpu, axis=0).tolist(), outputs=outs)
 
 
-def time_upstream(model, frames: np.ndarray, warmup_frames: int = 2, repeats: int = 1) -> dict:
+def _aggregator_under_autocast(model):
+    """Run upstream's aggregator under CPU bf16 autocast and hand the heads float32 tokens: the same mixed
+    precision as our bf16 mode (aggregator matmuls and KV cache in bf16, heads in f32). Returns an undo."""
+    import torch
+
+    forward = model.aggregator.forward
+
+    def to_f32(x):
+        if isinstance(x, torch.Tensor) and x.dtype == torch.bfloat16:
+            return x.float()
+        if isinstance(x, (list, tuple)):
+            return type(x)(to_f32(y) for y in x)
+        return x
+
+    def autocast_forward(*args, **kwargs):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = forward(*args, **kwargs)
+        tokens, *rest = out
+        return (to_f32(tokens), *rest)  # the rest (indices, the KV cache) as autocast left it
+
+    model.aggregator.forward = autocast_forward
+    return lambda: setattr(model.aggregator, "forward", forward)
+
+
+def time_upstream(model, frames: np.ndarray, warmup_frames: int = 2, repeats: int = 1,
+                  bf16_aggregator: bool = False) -> dict:
     """Per-frame latency of upstream ``inference`` over the frames (per frame, the minimum over ``repeats``
-    runs), and its per-frame outputs (numpy)."""
+    runs), and its per-frame outputs (numpy). ``bf16_aggregator``: the aggregator under CPU bf16 autocast."""
     import torch
 
     views = [{"img": torch.from_numpy(np.ascontiguousarray(f.transpose(2, 0, 1)))[None]} for f in frames]
     starts = []
     hook = model.aggregator.register_forward_pre_hook(
         lambda mod, args: starts.append((time.perf_counter(), time.process_time())))
+    undo = _aggregator_under_autocast(model) if bf16_aggregator else (lambda: None)
     try:
         with torch.no_grad():
             t = time.perf_counter()
@@ -230,13 +264,19 @@ def time_upstream(model, frames: np.ndarray, warmup_frames: int = 2, repeats: in
                 cpu.append([1e3 * (bounds[i + 1][1] - bounds[i][1]) for i in range(len(frames))])
     finally:
         hook.remove()
+        undo()
     outs = []
+    f32 = lambda x: x.float().numpy()  # noqa: E731
     for r in res.ress:
-        outs.append(dict(depth=r["depth"][0, ..., 0].numpy(), depth_conf=r["depth_conf"][0].numpy(),
-                         world_points=r["pts3d_in_other_view"][0].numpy(), world_points_conf=r["conf"][0].numpy(),
-                         pose_enc=r["camera_pose"][0].numpy()))
+        outs.append(dict(depth=f32(r["depth"][0, ..., 0]), depth_conf=f32(r["depth_conf"][0]),
+                         world_points=f32(r["pts3d_in_other_view"][0]), world_points_conf=f32(r["conf"][0]),
+                         pose_enc=f32(r["camera_pose"][0])))
     return dict(ms=np.min(runs, axis=0).tolist(), runs_ms=runs, cpu_ms=np.min(cpu, axis=0).tolist(),
                 warmup_s=warm_s, outputs=outs)
+
+
+def _output_errors(outs: list[dict], ref: list[dict]) -> dict:
+    return {k: rel_err(np.stack([o[k] for o in outs]), np.stack([o[k] for o in ref])) for k in OUTPUTS}
 
 
 def rel_err(ours, theirs) -> float:
@@ -272,8 +312,10 @@ def thread_settings(threads: int) -> dict:
 
 def run_benchmark(cfg: ModelConfig | None = None, *, height: int = 392, width: int = 518, frames: int = 8,
                   seed: int = 0, upstream_src: str | None = None, threads: int = 2, camera_mode: str = "upstream",
-                  repeats: int = 1, print_fn=print) -> dict:
-    """Time the JAX step (and upstream inference when ``upstream_src`` is given) and print the table."""
+                  repeats: int = 1, bf16: bool = False, print_fn=print) -> dict:
+    """Time the JAX step (and upstream inference when ``upstream_src`` is given) and print the table.
+    ``bf16``: also each side's bf16 mode (JAX: ``cast_params`` and a bf16 cache; upstream: its aggregator under
+    CPU bf16 autocast), with each mode's difference from the same side's float32 outputs."""
     from evict3r_jax import model as model_lib
 
     cfg = config_lib.mid() if cfg is None else cfg
@@ -309,6 +351,14 @@ def run_benchmark(cfg: ModelConfig | None = None, *, height: int = 392, width: i
                                        np.stack([o[k] for o in th["outputs"]])) for k in OUTPUTS}
         result["ratio"] = [t / j for t, j in zip(th["ms"], jx["ms"])]
         result["mean_ratio_excl_frame0"] = float(np.mean(result["ratio"][1:])) if frames > 1 else None
+    if bf16:
+        jb = time_jax(params, cfg, imgs, camera_mode, repeats, dtype="bfloat16")
+        result["jax_bf16"] = {k: v for k, v in jb.items() if k != "outputs"}
+        result["jax_bf16_vs_f32"] = _output_errors(jb["outputs"], jx["outputs"])
+        if torch_model is not None:
+            tb = time_upstream(torch_model, imgs, repeats=repeats, bf16_aggregator=True)
+            result["torch_bf16"] = {k: v for k, v in tb.items() if k != "outputs"}
+            result["torch_bf16_vs_f32"] = _output_errors(tb["outputs"], th["outputs"])
     result["peak_rss_mb"] = peak_rss_mb()
     result["loadavg_end"] = _loadavg()
     print_fn(format_report(result))
@@ -348,11 +398,36 @@ def format_report(r: dict) -> str:
             lines.append(f"mean ratio torch/jax excluding frame 0: {r['mean_ratio_excl_frame0']:.2f}")
         lines.append("parity jax vs torch, max|diff|/max|torch| over all frames: "
                      + ", ".join(f"{k} {v:.1e}" for k, v in r["parity"].items()))
+    if "jax_bf16" in r:
+        lines += _format_bf16(r)
     lines.append(f"peak RSS: {r['peak_rss_mb_after_jax']:.0f} MiB after the JAX run, {r['peak_rss_mb']:.0f} MiB "
                  "at the end (process maximum)")
     lines.append(f"load average (1, 5, 15 min) at the start: {r['loadavg_start']}, at the end: {r['loadavg_end']} "
                  "(wall times on a busy machine are inflated; CPU times much less so)")
     return "\n".join(lines)
+
+
+def _format_bf16(r: dict) -> list[str]:
+    """The bf16 modes beside float32: per-frame means (frames 1..) and each mode's error against its own f32."""
+    def mean1(x):
+        return float(np.mean(x[1:] if len(x) > 1 else x))
+
+    rows = [("JAX float32", r["jax"]), ("JAX bf16", r["jax_bf16"])]
+    if "torch_bf16" in r:
+        rows += [("torch float32", r["torch"]), ("torch bf16 (aggregator autocast)", r["torch_bf16"])]
+    base = mean1(r["torch"]["ms"]) if "torch" in r else None
+    lines = ["bf16 modes (mean per frame excluding frame 0):",
+             "| run | ms wall | ms CPU | torch f32 / run |" if base else "| run | ms wall | ms CPU |",
+             "|---|---|---|---|" if base else "|---|---|---|"]
+    for name, t in rows:
+        cells = [name, f"{mean1(t['ms']):.1f}", f"{mean1(t['cpu_ms']):.1f}"]
+        if base:
+            cells.append(f"{base / mean1(t['ms']):.2f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    for key, label in (("jax_bf16_vs_f32", "JAX bf16 vs JAX f32"), ("torch_bf16_vs_f32", "torch bf16 vs torch f32")):
+        if key in r:
+            lines.append(f"{label}, max|diff|/max|f32|: " + ", ".join(f"{k} {v:.1e}" for k, v in r[key].items()))
+    return lines
 
 
 def pin_cpus(n: int) -> list[int]:
@@ -406,6 +481,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--camera-mode", default="upstream", choices=["upstream", "per_iteration"])
     ap.add_argument("--repeats", type=int, default=1, help="timed streams per side; per frame the minimum (1)")
     ap.add_argument("--json", help="also write the results to this JSON file")
+    ap.add_argument("--bf16", action="store_true",
+                    help="also time each side's bf16 mode (JAX --dtype bfloat16; upstream's aggregator under CPU "
+                         "bf16 autocast) and report its difference from float32")
     ap.add_argument("--breakdown", action="store_true",
                     help="time each component of the step over a cache of FRAMES-1 frames on both sides, with "
                          "counted FLOPs and the rate its own matmul/conv shapes reach alone (benchmarks/breakdown.py)")
@@ -422,7 +500,7 @@ def main(argv: list[str] | None = None) -> int:
     result = run_benchmark(config_lib.preset(args.preset), height=args.height, width=args.width,
                            frames=args.frames, seed=args.seed,
                            upstream_src=None if args.no_upstream else args.upstream_src, threads=args.threads,
-                           camera_mode=args.camera_mode, repeats=args.repeats)
+                           camera_mode=args.camera_mode, repeats=args.repeats, bf16=args.bf16)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=1)

@@ -481,7 +481,7 @@ def _run_full_cache(acc: MethodAccumulator, group: Group, sequence: LoadedSequen
     state = stream.init_state(cfg, image_hw, horizon, policy="none", camera_capacity_frames=max(horizon, 2))
     parts = cache.cache_bytes(state)  # before streaming: the step donates the state
     capacity = int(state.kv.valid.shape[-1])
-    slot_bytes = bytes_per_slot(cfg, state.kv.k.dtype, state.eviction.cum.dtype)
+    slot_bytes = bytes_per_slot(cfg, state.kv.dtype, state.eviction.cum.dtype)
     run = _stream(_step_function(cfg, "none", camera_mode, False), params, state, images, output_key)
     acc.kv_alloc_bytes = max(acc.kv_alloc_bytes, _kv_bytes(parts))
     acc.kv_alloc_sweep_bytes = acc.kv_alloc_bytes
@@ -504,7 +504,7 @@ def _run_budgets(accumulators: dict, group: Group, sequence: LoadedSequence, ima
                               camera_capacity_frames=camera_frames)
     sweep_parts = _abstract_bytes(jax.eval_shape(lambda s: sweep.unstack(s, 0), states))
     capacity = int(states.kv.valid.shape[-1])
-    slot_bytes = bytes_per_slot(cfg, states.kv.k.dtype, states.eviction.cum.dtype)
+    slot_bytes = bytes_per_slot(cfg, states.kv.dtype, states.eviction.cum.dtype)
     run = _budget_axis_first(
         _stream(_step_function(cfg, policy, camera_mode, True), params, states, images, output_key))
     rss = peak_rss_mib()

@@ -16,6 +16,9 @@
 // Logits are computed transposed, st[key][query], with vectors along the queries: the softmax's max and sum are
 // vertical vector ops, and P v then broadcasts 8 consecutive floats of one row of st (as a packed GEMM would).
 // The vectors are GCC vector extensions (16 floats), so the same source compiles for AVX-512, AVX2 or NEON.
+//
+// Keys and values may be bfloat16 (the bf16 mode's cache): pass 0 widens them to f32 while it packs them, so a
+// bf16 cache is read at half the bytes and never copied to f32 first; all arithmetic stays f32.
 
 #include <sched.h>
 
@@ -49,6 +52,14 @@ constexpr int kPvRows = 8;                   // query rows per P v micro-kernel 
 #define KEY_CHUNK 128
 #endif
 constexpr int kKeyChunk = KEY_CHUNK;         // keys per chunk: st [128][64] and a value panel stay in L1/L2
+
+inline float widen(float x) { return x; }
+inline float widen(uint16_t bf16) {  // bfloat16 is the high half of a float32
+  const uint32_t bits = static_cast<uint32_t>(bf16) << 16;
+  float x;
+  std::memcpy(&x, &bits, sizeof(x));
+  return x;
+}
 
 inline vf load(const float* p) { return *reinterpret_cast<const vf_unaligned*>(p); }
 inline void store(float* p, vf x) { *reinterpret_cast<vf_unaligned*>(p) = x; }
@@ -172,8 +183,8 @@ struct Scratch {
   std::vector<int32_t> idx;
 };
 
-template <int D>
-void attention(const float* q, const float* k, const float* v, const bool* allowed, int64_t h, int64_t m,
+template <int D, typename KV>
+void attention(const float* q, const KV* k, const KV* v, const bool* allowed, int64_t h, int64_t m,
                int64_t c, bool with_totals, int threads, float* out, float* totals) {
   // One scratch for the process (calls come one at a time from the step); a concurrent call gets its own.
   static std::mutex shared_lock;
@@ -211,14 +222,15 @@ void attention(const float* q, const float* k, const float* v, const bool* allow
       for (int dd = 0; dd < D; ++dd) qt[dd * m_pad + r] = qh[r * D + dd] * scale;
     float* kp = kp_all + hh * n_pad * D;
     float* vc = vc_all + hh * n_pad * D;
-    const float* kh = k + hh * c * D;
-    const float* vh = v + hh * c * D;
+    const KV* kh = k + hh * c * D;
+    const KV* vh = v + hh * c * D;
     for (int64_t j = 0; j < n_pad; ++j) {
       float* kdst = kp + (j / kKeyGroup) * D * kKeyGroup + j % kKeyGroup;
       if (j < n) {
-        const float* krow = kh + static_cast<int64_t>(idx[j]) * D;
-        for (int dd = 0; dd < D; ++dd) kdst[dd * kKeyGroup] = krow[dd];
-        std::memcpy(vc + j * D, vh + static_cast<int64_t>(idx[j]) * D, D * sizeof(float));
+        const KV* krow = kh + static_cast<int64_t>(idx[j]) * D;
+        const KV* vrow = vh + static_cast<int64_t>(idx[j]) * D;
+        for (int dd = 0; dd < D; ++dd) kdst[dd * kKeyGroup] = widen(krow[dd]);
+        for (int dd = 0; dd < D; ++dd) vc[j * D + dd] = widen(vrow[dd]);
       } else {
         for (int dd = 0; dd < D; ++dd) kdst[dd * kKeyGroup] = 0.0f;
         std::fill(vc + j * D, vc + (j + 1) * D, 0.0f);
@@ -310,7 +322,8 @@ void attention(const float* q, const float* k, const float* v, const bool* allow
   });
 }
 
-ffi::Error CacheAttention(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> v,
+template <ffi::DataType KV>
+ffi::Error CacheAttention(ffi::Buffer<ffi::F32> q, ffi::Buffer<KV> k, ffi::Buffer<KV> v,
                           ffi::Buffer<ffi::PRED> allowed, ffi::ResultBuffer<ffi::F32> out,
                           ffi::ResultBuffer<ffi::F32> totals, bool with_totals, int64_t threads) {
   auto qd = q.dimensions(), kd = k.dimensions();
@@ -335,13 +348,36 @@ ffi::Error CacheAttention(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k, ffi:
   return ffi::Error::Success();
 }
 
+ffi::Error CacheAttentionF32(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> v,
+                             ffi::Buffer<ffi::PRED> allowed, ffi::ResultBuffer<ffi::F32> out,
+                             ffi::ResultBuffer<ffi::F32> totals, bool with_totals, int64_t threads) {
+  return CacheAttention<ffi::F32>(q, k, v, allowed, out, totals, with_totals, threads);
+}
+
+ffi::Error CacheAttentionBf16(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::U16> k, ffi::Buffer<ffi::U16> v,
+                              ffi::Buffer<ffi::PRED> allowed, ffi::ResultBuffer<ffi::F32> out,
+                              ffi::ResultBuffer<ffi::F32> totals, bool with_totals, int64_t threads) {
+  return CacheAttention<ffi::U16>(q, k, v, allowed, out, totals, with_totals, threads);
+}
+
 }  // namespace
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(Evict3rCacheAttention, CacheAttention,
+// q is always f32; keys and values f32, or bf16 passed as their uint16 bits (how the cache stores them).
+XLA_FFI_DEFINE_HANDLER_SYMBOL(Evict3rCacheAttention, CacheAttentionF32,
                               ffi::Ffi::Bind()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Attr<bool>("with_totals")
+                                  .Attr<int64_t>("threads"));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(Evict3rCacheAttentionBf16, CacheAttentionBf16,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::U16>>()
+                                  .Arg<ffi::Buffer<ffi::U16>>()
                                   .Arg<ffi::Buffer<ffi::PRED>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()

@@ -2,7 +2,8 @@
 
 ``cache_attention(q, k, v, allowed, block, with_key_totals)`` has the contract of ``layers.blocked_attention``
 (output [h, m, d] and Evict3R's per-key totals [c]) and is what ``cache.cache_attention_fn("auto")`` picks on
-the CPU when ``available()``: f32, head dimension 16/32/64/128, a C++ compiler on the PATH (``$CXX`` or g++).
+the CPU when ``available()``: f32 or bf16 operands (computed in f32; a bf16 cache is widened while it is packed,
+never copied to f32 first), head dimension 16/32/64/128, a C++ compiler on the PATH (``$CXX`` or g++).
 Otherwise the blocked XLA attention is used, with the same results. The library is compiled once per source,
 compiler, jaxlib and CPU (``-march=native``) into ``$EVICT3R_KERNEL_CACHE`` (default ~/.cache/evict3r_jax/kernels).
 
@@ -29,7 +30,9 @@ from jaxtyping import Array, Bool, Float
 logger = logging.getLogger("evict3r_jax.kernels")
 
 SOURCE = Path(__file__).with_name("cpu_attention.cc")
-TARGET = "evict3r_cache_attention"
+TARGET = "evict3r_cache_attention"            # keys and values f32
+TARGET_BF16 = "evict3r_cache_attention_bf16"  # keys and values bf16 (q is f32 in both)
+DTYPES = (jnp.float32, jnp.bfloat16)
 HEAD_DIMS = (16, 32, 64, 128)
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-w")
 
@@ -87,6 +90,8 @@ def _load() -> str | None:
             _build(compiler, path)
         library = ctypes.cdll.LoadLibrary(str(path))
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(library.Evict3rCacheAttention), platform="cpu")
+        jax.ffi.register_ffi_target(TARGET_BF16, jax.ffi.pycapsule(library.Evict3rCacheAttentionBf16),
+                                    platform="cpu")
     except (OSError, RuntimeError, subprocess.SubprocessError) as error:
         logger.warning("CPU attention kernel unavailable, using the XLA blocked attention: %s", error)
         return str(error)
@@ -99,7 +104,7 @@ def unavailable_reason() -> str | None:
 
 def available(head_dim: int, dtype) -> bool:
     """Whether the kernel can run this attention (and is built and registered)."""
-    return head_dim in HEAD_DIMS and jnp.dtype(dtype) == jnp.float32 and _load() is None
+    return head_dim in HEAD_DIMS and jnp.dtype(dtype) in DTYPES and _load() is None
 
 
 def _threads() -> int:
@@ -111,12 +116,18 @@ def _threads() -> int:
 
 
 def _call(q, k, v, allowed, *, with_key_totals: bool):
+    """q in f32 (small: one frame); keys and values as they are if both are bf16, else in f32; the output in
+    q's dtype."""
     c = k.shape[1]
     out_types = (jax.ShapeDtypeStruct(q.shape, jnp.float32),
                  jax.ShapeDtypeStruct((c if with_key_totals else 0,), jnp.float32))
-    out, totals = jax.ffi.ffi_call(TARGET, out_types)(
-        q, k, v, allowed.astype(jnp.bool_), with_totals=with_key_totals, threads=_threads())
-    return out, (totals if with_key_totals else None)
+    if k.dtype == v.dtype == jnp.bfloat16:  # as their bits: a cache's bitcast from its uint16 storage folds away
+        target, k, v = TARGET_BF16, *(jax.lax.bitcast_convert_type(x, jnp.uint16) for x in (k, v))
+    else:
+        target, k, v = TARGET, k.astype(jnp.float32), v.astype(jnp.float32)
+    out, totals = jax.ffi.ffi_call(target, out_types)(
+        q.astype(jnp.float32), k, v, allowed.astype(jnp.bool_), with_totals=with_key_totals, threads=_threads())
+    return out.astype(q.dtype), (totals if with_key_totals else None)
 
 
 @functools.cache
@@ -135,7 +146,7 @@ def cache_attention(q: Float[Array, "h m d"], k: Float[Array, "h c d"], v: Float
     del block
     if not available(q.shape[-1], q.dtype):
         raise ValueError(f"the CPU attention kernel cannot run head dimension {q.shape[-1]} in {q.dtype} "
-                         f"({unavailable_reason() or 'f32 and head dimension in ' + str(HEAD_DIMS) + ' only'})")
+                         f"({unavailable_reason() or 'f32/bf16 and head dimension in ' + str(HEAD_DIMS) + ' only'})")
     return _kernel_fn(with_key_totals)(q, k, v, allowed)
 
 

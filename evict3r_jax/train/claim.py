@@ -87,14 +87,14 @@ def run_claim(params, cfg, *, n_sequences: int = 8, n_frames: int = 64, size=(11
         seq = data.held_out_sequence(first_seed + i, n_frames, size, span=1.0)
         images = np.ascontiguousarray(seq.images)
         state = stream.init_state(cfg, hw, n_frames, policy=FULL, camera_capacity_frames=n_frames)
-        slot_bytes = budgets.bytes_per_slot(cfg, state.kv.k.dtype, state.eviction.cum.dtype)
+        slot_bytes = budgets.bytes_per_slot(cfg, state.kv.dtype, state.eviction.cum.dtype)
         full = _stream(full_step, params, state, images)
         per_method.setdefault(FULL, []).append(method_metrics(full, None, seq, slot_bytes))
         for policy in policies:
             states = sweep.init_sweep(cfg, hw, policy, [budgets.Budget.fraction(p, n_frames) for p in fractions],
                                       temps=[temp] * len(fractions), horizon_frames=n_frames,
                                       camera_capacity_frames=n_frames)
-            slot_bytes = budgets.bytes_per_slot(cfg, states.kv.k.dtype, get_policy(policy).cum_dtype)
+            slot_bytes = budgets.bytes_per_slot(cfg, states.kv.dtype, get_policy(policy).cum_dtype)
             swept = _stream(sweep_steps[policy], params, states, images)
             for b, p in enumerate(fractions):
                 run = {k: v[:, b] for k, v in swept.items()}
