@@ -53,12 +53,23 @@ constexpr int kPvRows = 8;                   // query rows per P v micro-kernel 
 #endif
 constexpr int kKeyChunk = KEY_CHUNK;         // keys per chunk: st [128][64] and a value panel stay in L1/L2
 
-inline float widen(float x) { return x; }
-inline float widen(uint16_t bf16) {  // bfloat16 is the high half of a float32
-  const uint32_t bits = static_cast<uint32_t>(bf16) << 16;
-  float x;
-  std::memcpy(&x, &bits, sizeof(x));
-  return x;
+// One row of D keys or values as f32: a copy, or bf16 (the high half of a float32) widened 16 lanes at a time.
+template <int D>
+inline void widen_row(const float* src, float* dst) {
+  std::memcpy(dst, src, D * sizeof(float));
+}
+
+template <int D>
+inline void widen_row(const uint16_t* src, float* dst) {
+  typedef uint16_t vh __attribute__((vector_size(32)));
+  typedef uint32_t vu __attribute__((vector_size(64)));
+  static_assert(D % 16 == 0, "head dimension must be a multiple of 16");
+  for (int dd = 0; dd < D; dd += 16) {
+    vh half;
+    std::memcpy(&half, src + dd, sizeof(half));
+    const vu bits = __builtin_convertvector(half, vu) << 16;
+    std::memcpy(dst + dd, &bits, sizeof(bits));
+  }
 }
 
 inline vf load(const float* p) { return *reinterpret_cast<const vf_unaligned*>(p); }
@@ -227,10 +238,10 @@ void attention(const float* q, const KV* k, const KV* v, const bool* allowed, in
     for (int64_t j = 0; j < n_pad; ++j) {
       float* kdst = kp + (j / kKeyGroup) * D * kKeyGroup + j % kKeyGroup;
       if (j < n) {
-        const KV* krow = kh + static_cast<int64_t>(idx[j]) * D;
-        const KV* vrow = vh + static_cast<int64_t>(idx[j]) * D;
-        for (int dd = 0; dd < D; ++dd) kdst[dd * kKeyGroup] = widen(krow[dd]);
-        for (int dd = 0; dd < D; ++dd) vc[j * D + dd] = widen(vrow[dd]);
+        alignas(64) float krow[D];
+        widen_row<D>(kh + static_cast<int64_t>(idx[j]) * D, krow);
+        for (int dd = 0; dd < D; ++dd) kdst[dd * kKeyGroup] = krow[dd];
+        widen_row<D>(vh + static_cast<int64_t>(idx[j]) * D, vc + j * D);
       } else {
         for (int dd = 0; dd < D; ++dd) kdst[dd * kKeyGroup] = 0.0f;
         std::fill(vc + j * D, vc + (j + 1) * D, 0.0f);
