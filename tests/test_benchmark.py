@@ -20,6 +20,15 @@ def test_benchmark_jax_only_runs_and_prints_a_table(capsys, tmp_path):
     assert "torch" not in result
 
 
+def test_benchmark_bf16_rows_and_their_error_against_float32(capsys):
+    result = benchmark.run_benchmark(config.tiny(), height=28, width=42, frames=2, bf16=True)
+    text = capsys.readouterr().out
+    assert "| JAX bf16 |" in text and "JAX bf16 vs JAX f32" in text
+    assert len(result["jax_bf16"]["ms"]) == 2
+    errors = result["jax_bf16_vs_f32"]
+    assert 0 < errors["depth"] < 5e-2 and 0 < errors["pose_enc"] < 5e-2, errors  # bf16 differs, but not much
+
+
 def test_upstream_kwargs_cover_the_config():
     kw = benchmark.upstream_kwargs(config.mid())
     assert kw["dino"]["embed_dim"] == kw["aggregator"]["embed_dim"] == 384
@@ -38,6 +47,15 @@ def test_benchmark_with_upstream_runs_identical_weights(upstream_src, capsys):
     assert "| frame | jax ms | torch ms | ratio torch/jax |" in text and "mean ratio torch/jax" in text
     assert len(result["torch"]["ms"]) == len(result["ratio"]) == 3
     assert max(result["parity"].values()) <= 1e-4, result["parity"]
+
+
+@pytest.mark.upstream
+def test_benchmark_bf16_runs_upstream_aggregator_under_autocast(upstream_src, capsys):
+    result = benchmark.run_benchmark(config.tiny_dino(), height=56, width=84, frames=2, upstream_src=upstream_src,
+                                     bf16=True)
+    assert "| torch bf16 (aggregator autocast) |" in capsys.readouterr().out
+    errors = result["torch_bf16_vs_f32"]
+    assert 0 < max(errors.values()) < 5e-2, errors
 
 
 def test_flop_count_walks_scans_conds_and_custom_vmap():
