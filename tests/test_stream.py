@@ -104,3 +104,26 @@ def test_attention_kernels_give_the_blocked_step(tiny):
         np.testing.assert_array_equal(results[kernel][1], results["blocked"][1])
     with pytest.raises(ValueError, match="attention kernel"):
         cache.cache_attention_fn("nope")
+
+
+def test_bf16_cache_is_stored_as_bits_and_survives_a_resume_point(tmp_path):
+    """A bf16 KV cache keeps uint16 bits (XLA CPU has no in-place bf16 scatter); the value dtype is still bf16,
+    the written slots decode to the bf16-rounded keys, and a resume point restores the bits exactly."""
+    from evict3r_jax.runner import resume
+
+    cfg = config.tiny()
+    params = model.cast_params(model.init_params(cfg, 0), jnp.bfloat16)
+    init = lambda: stream.init_state(cfg, (28, 42), 3, dtype=jnp.bfloat16)  # noqa: E731
+    state = init()
+    assert state.kv.k.dtype == jnp.uint16 and state.kv.dtype == jnp.bfloat16
+    step = stream.make_step(cfg)
+    frames = np.random.default_rng(0).random((2, 28, 42, 3), dtype=np.float32)
+    for f in frames:
+        _, state = step(params, state, jnp.asarray(f))
+    keys = np.asarray(cache.from_storage(state.kv.k), np.float32)
+    valid = np.asarray(state.kv.valid)
+    assert np.isfinite(keys).all() and np.abs(keys[0][:, valid[0]]).max() > 0
+    assert not np.abs(keys[0][:, ~valid[0]]).any()  # free slots stay zero
+    point = resume.save_point(tmp_path, state, {"frames_done": 2})
+    back = resume.load_state(point, jax.eval_shape(init))
+    np.testing.assert_array_equal(np.asarray(back.kv.k), np.asarray(state.kv.k))
