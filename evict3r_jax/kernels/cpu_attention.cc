@@ -374,23 +374,17 @@ ffi::Error CacheAttentionBf16(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::U16> k, 
 }  // namespace
 
 // q is always f32; keys and values f32, or bf16 passed as their uint16 bits (how the cache stores them).
-XLA_FFI_DEFINE_HANDLER_SYMBOL(Evict3rCacheAttention, CacheAttentionF32,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::PRED>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Attr<bool>("with_totals")
-                                  .Attr<int64_t>("threads"));
+#define EVICT3R_CACHE_ATTENTION_BINDING(KV)          \
+  ffi::Ffi::Bind()                                   \
+      .Arg<ffi::Buffer<ffi::F32>>()                  \
+      .Arg<ffi::Buffer<KV>>()                        \
+      .Arg<ffi::Buffer<KV>>()                        \
+      .Arg<ffi::Buffer<ffi::PRED>>()                 \
+      .Ret<ffi::Buffer<ffi::F32>>()                  \
+      .Ret<ffi::Buffer<ffi::F32>>()                  \
+      .Attr<bool>("with_totals")                     \
+      .Attr<int64_t>("threads")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(Evict3rCacheAttention, CacheAttentionF32, EVICT3R_CACHE_ATTENTION_BINDING(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(Evict3rCacheAttentionBf16, CacheAttentionBf16,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::U16>>()
-                                  .Arg<ffi::Buffer<ffi::U16>>()
-                                  .Arg<ffi::Buffer<ffi::PRED>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Attr<bool>("with_totals")
-                                  .Attr<int64_t>("threads"));
+                              EVICT3R_CACHE_ATTENTION_BINDING(ffi::U16));
