@@ -86,20 +86,43 @@ def test_auto_falls_back_where_the_kernel_cannot_run():
         cpu_attention.cache_attention(q, k, v, allowed, 256, True)
 
 
-def test_bf16_keys_and_values_are_widened_exactly():
-    """A bf16 cache (the bf16 mode) is widened while it is packed: the same numbers as the f32 kernel on the
-    upcast cache, bit for bit; bf16 queries come back in bf16."""
-    q, k, v, allowed = _inputs(3, 70, 300, 64, 0.7)
+def _reference64(q, k, v, allowed):
+    q, k, v = (np.asarray(x, np.float64) for x in (q, k, v))
+    s = np.einsum("hmd,hcd->hmc", q, k) / np.sqrt(q.shape[-1])
+    s = np.where(np.asarray(allowed)[None, None], s, -np.inf)
+    p = np.exp(s - s.max(-1, keepdims=True))
+    p /= p.sum(-1, keepdims=True)
+    return np.einsum("hmc,hcd->hmd", p, v), p.mean(0).sum(0)
+
+
+@pytest.mark.parametrize("d", [16, 32, 64, 128])
+def test_bf16_cache_against_float64(d):
+    """A bf16 cache (the bf16 mode): with AMX (head sizes that are multiples of 32) both matmuls run in bf16 with
+    f32 accumulation, elsewhere keys and values are widened to f32; either way within bf16 accuracy of the
+    float64 attention of the bf16-rounded operands, and bf16 queries come back in bf16."""
+    q, k, v, allowed = _inputs(3, 70, 300, d, 0.7)
     kb, vb = k.astype(jnp.bfloat16), v.astype(jnp.bfloat16)
     out, tot = _kernel(q, kb, vb, allowed, 256, True)
-    ref_out, ref_tot = _kernel(q, kb.astype(jnp.float32), vb.astype(jnp.float32), allowed, 256, True)
-    np.testing.assert_array_equal(np.asarray(out), np.asarray(ref_out))
-    np.testing.assert_array_equal(np.asarray(tot), np.asarray(ref_tot))
+    ref_out, ref_tot = _reference64(q.astype(jnp.bfloat16), kb, vb, allowed)
+    assert _rel(out, ref_out) < 1e-2 and _rel(tot, ref_tot) < 1e-2
     out16, _ = _kernel(q.astype(jnp.bfloat16), kb, vb, allowed, 256, False)
-    assert out16.dtype == jnp.bfloat16 and _rel(out16.astype(jnp.float32), ref_out) < 1e-2
+    assert out16.dtype == jnp.bfloat16 and _rel(out16.astype(jnp.float32), ref_out) < 2e-2
     # "auto" takes the kernel for bf16 operands too (the XLA forms' bf16 batched dots are slow on CPU).
     auto_out, _ = jax.jit(cache.cache_attention_fn("auto"), static_argnums=(4, 5))(q, kb, vb, allowed, 256, True)
     np.testing.assert_array_equal(np.asarray(auto_out), np.asarray(out))
+
+
+def test_bf16_cache_with_no_or_one_allowed_key():
+    q, k, v, _ = _inputs(2, 20, 64, 64, 1.0)
+    kb, vb = k.astype(jnp.bfloat16), v.astype(jnp.bfloat16)
+    none = jnp.zeros((64,), bool)
+    out, tot = _kernel(q, kb, vb, none, 256, True)
+    assert not np.asarray(out).any() and not np.asarray(tot).any()
+    one = none.at[37].set(True)
+    out, tot = _kernel(q, kb, vb, one, 256, True)
+    np.testing.assert_allclose(np.asarray(out), np.broadcast_to(np.asarray(vb[:, 37:38], np.float32), out.shape),
+                               rtol=0, atol=0)
+    assert abs(float(tot[37]) - 20.0) < 1e-3 and float(np.abs(np.delete(np.asarray(tot), 37)).max()) == 0.0
 
 
 def test_threads_setting(monkeypatch):

@@ -17,10 +17,15 @@
 // vertical vector ops, and P v then broadcasts 8 consecutive floats of one row of st (as a packed GEMM would).
 // The vectors are GCC vector extensions (16 floats), so the same source compiles for AVX-512, AVX2 or NEON.
 //
-// Keys and values may be bfloat16 (the bf16 mode's cache): pass 0 widens them to f32 while it packs them, so a
-// bf16 cache is read at half the bytes and never copied to f32 first; all arithmetic stays f32.
+// Keys and values may be bfloat16 (the bf16 mode's cache, passed as its uint16 bits). On a CPU with AMX-BF16 (and
+// a head size that is a multiple of 32) both matmuls then run on the AMX tiles with f32 accumulation, as torch's
+// bf16 attention does: the logits come out as 16x16 tiles of st = K Q^T (q rounded to bf16), and each chunk's
+// probabilities, rounded to bf16 pairs of consecutive keys, multiply the transposed values into o^T; the softmax
+// (max, exp, sums, log-sum-exp) stays f32. Elsewhere pass 0 widens bf16 keys and values to f32 as it packs them.
 
 #include <sched.h>
+#include <sys/syscall.h>
+#include <unistd.h>
 
 #include <algorithm>
 #include <atomic>
@@ -30,9 +35,17 @@
 #include <limits>
 #include <mutex>
 #include <thread>
+#include <type_traits>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
+
+#if defined(__AMX_BF16__) && defined(__AMX_TILE__) && defined(__linux__)
+#include <immintrin.h>
+#define EVICT3R_AMX 1
+#else
+#define EVICT3R_AMX 0
+#endif
 
 namespace ffi = xla::ffi;
 
@@ -59,13 +72,14 @@ inline void widen_row(const float* src, float* dst) {
   std::memcpy(dst, src, D * sizeof(float));
 }
 
+typedef uint16_t vh16 __attribute__((vector_size(32)));
+typedef uint32_t vu __attribute__((vector_size(64)));
+
 template <int D>
 inline void widen_row(const uint16_t* src, float* dst) {
-  typedef uint16_t vh __attribute__((vector_size(32)));
-  typedef uint32_t vu __attribute__((vector_size(64)));
   static_assert(D % 16 == 0, "head dimension must be a multiple of 16");
   for (int dd = 0; dd < D; dd += 16) {
-    vh half;
+    vh16 half;
     std::memcpy(&half, src + dd, sizeof(half));
     const vu bits = __builtin_convertvector(half, vu) << 16;
     std::memcpy(dst + dd, &bits, sizeof(bits));
@@ -162,6 +176,125 @@ void tile_pv(const float* st, int ncols, const float* vc, float* o) {
   }
 }
 
+// One chunk's online-softmax step for a tile, on its logits st[j][r]: the new running maxima, corr = the factor
+// the rows' earlier sums must be scaled by (1 where a row's max did not move; returns whether any did), exp(s -
+// max) in place (0 for the padding keys up to ncols), and den scaled and increased by the chunk's sums.
+inline bool softmax_chunk(float* st, int valid, int ncols, vf* mx, vf* den, vf* corr) {
+  vf cmax[kQueryVecs];
+  for (int i = 0; i < kQueryVecs; ++i) cmax[i] = mx[i];
+  for (int j = 0; j < valid; ++j)
+    for (int i = 0; i < kQueryVecs; ++i) cmax[i] = vmax(cmax[i], load(st + j * kQueryTile + i * kLanes));
+  bool moved = false;
+  for (int i = 0; i < kQueryVecs; ++i) {
+    corr[i] = splat(1.0f);
+    if (any_differ(cmax[i], mx[i])) {
+      corr[i] = vexp(mx[i] - cmax[i]);
+      den[i] *= corr[i];
+      mx[i] = cmax[i];
+      moved = true;
+    }
+  }
+  vf chunk_sum[kQueryVecs] = {};
+  for (int j = 0; j < ncols; ++j) {
+    float* row = st + j * kQueryTile;
+    if (j >= valid) {  // padding keys of the chunk's last group
+      std::fill(row, row + kQueryTile, 0.0f);
+      continue;
+    }
+    for (int i = 0; i < kQueryVecs; ++i) {
+      vf e = vexp(load(row + i * kLanes) - mx[i]);
+      store(row + i * kLanes, e);
+      chunk_sum[i] += e;
+    }
+  }
+  for (int i = 0; i < kQueryVecs; ++i) den[i] += chunk_sum[i];
+  return moved;
+}
+
+// float32 -> bfloat16 bits (round to nearest even; the operands here are finite), in the low 16 bits.
+inline vu bf16_bits(vf x) {
+  const vu u = (vu)x;
+  return (u + 0x7fffu + ((u >> 16) & 1u)) >> 16;
+}
+
+inline uint32_t bf16_bits(float x) {
+  uint32_t u;
+  std::memcpy(&u, &x, sizeof(u));
+  return (u + 0x7fffu + ((u >> 16) & 1u)) >> 16;
+}
+
+#if EVICT3R_AMX
+// The process may use the AMX tile state once Linux grants it (once per process); each thread loads the tile
+// configuration before its first tile instruction. Tiles 0-3: 16x16 f32 accumulators (one per 16-query block),
+// tile 4: the A operand (16 rows x 32 bf16), tile 5: the B operand (16 pairs x 16 columns).
+bool amx_granted() {
+  static const bool granted = syscall(SYS_arch_prctl, 0x1023 /* ARCH_REQ_XCOMP_PERM */, 18 /* XTILEDATA */) == 0;
+  return granted;
+}
+
+struct alignas(64) TileConfig {
+  uint8_t palette = 1, start_row = 0, reserved[14] = {};
+  uint16_t colsb[16] = {64, 64, 64, 64, 64, 64};
+  uint8_t rows[16] = {16, 16, 16, 16, 16, 16};
+};
+
+inline void configure_tiles() {
+  static const TileConfig config;
+  _tile_loadconfig(&config);
+}
+
+#define EVICT3R_TILE_STEP(C) _tile_loadd(5, b + (C) * kLanes, ldb); _tile_dpbf16ps(C, 4, 5)
+
+// st[j][r] = sum_d k[j][d] q[r][d] for the chunk's ncols (a multiple of 32) keys and the tile's 64 queries:
+// A = 16 keys x 32 dims of the compacted keys kc [j][D], B = the queries' (d, d+1) pairs qt2 [d / 2][r].
+template <int D>
+void amx_logits(const uint32_t* qt2, int64_t ldq, const uint16_t* kc, int ncols, float* st) {
+  const int64_t ldb = ldq * sizeof(uint32_t);
+  for (int j0 = 0; j0 < ncols; j0 += kLanes) {
+    _tile_zero(0); _tile_zero(1); _tile_zero(2); _tile_zero(3);
+    for (int s = 0; s < D / 32; ++s) {
+      _tile_loadd(4, kc + j0 * D + s * 32, D * sizeof(uint16_t));
+      const uint32_t* b = qt2 + s * kLanes * ldq;
+      EVICT3R_TILE_STEP(0); EVICT3R_TILE_STEP(1); EVICT3R_TILE_STEP(2); EVICT3R_TILE_STEP(3);
+    }
+    float* c = st + j0 * kQueryTile;
+    const int ldc = kQueryTile * sizeof(float);
+    _tile_stored(0, c, ldc); _tile_stored(1, c + kLanes, ldc); _tile_stored(2, c + 2 * kLanes, ldc);
+    _tile_stored(3, c + 3 * kLanes, ldc);
+  }
+}
+
+// sp[j / 2][r] = bf16 pair (p[j][r], p[j + 1][r]) for the chunk's ncols (even) keys and the tile's rows.
+inline void pair_probabilities(const float* st, int ncols, uint32_t* sp) {
+  for (int j = 0; j < ncols; j += 2)
+    for (int i = 0; i < kQueryVecs; ++i) {
+      const vu pair = bf16_bits(load(st + j * kQueryTile + i * kLanes)) |
+                      (bf16_bits(load(st + (j + 1) * kQueryTile + i * kLanes)) << 16);
+      std::memcpy(sp + (j / 2) * kQueryTile + i * kLanes, &pair, sizeof(pair));
+    }
+}
+
+// ot[n][r] += sum_j v[j][n] p[j][r] over the chunk's ncols (a multiple of 32) keys: A = 16 value columns x 32 keys
+// of the transposed values vt [n][j] (row stride ldv), B = the probability pairs sp [j / 2][r].
+template <int D>
+void amx_pv(const uint16_t* vt, int64_t ldv, const uint32_t* sp, int ncols, float* ot) {
+  const int64_t ldb = kQueryTile * sizeof(uint32_t);
+  const int ldc = kQueryTile * sizeof(float);
+  for (int n0 = 0; n0 < D; n0 += kLanes) {
+    float* c = ot + n0 * kQueryTile;
+    _tile_loadd(0, c, ldc); _tile_loadd(1, c + kLanes, ldc); _tile_loadd(2, c + 2 * kLanes, ldc);
+    _tile_loadd(3, c + 3 * kLanes, ldc);
+    for (int k0 = 0; k0 < ncols; k0 += 32) {
+      _tile_loadd(4, vt + n0 * ldv + k0, ldv * sizeof(uint16_t));
+      const uint32_t* b = sp + (k0 / 2) * kQueryTile;
+      EVICT3R_TILE_STEP(0); EVICT3R_TILE_STEP(1); EVICT3R_TILE_STEP(2); EVICT3R_TILE_STEP(3);
+    }
+    _tile_stored(0, c, ldc); _tile_stored(1, c + kLanes, ldc); _tile_stored(2, c + 2 * kLanes, ldc);
+    _tile_stored(3, c + 3 * kLanes, ldc);
+  }
+}
+#endif
+
 template <typename F>
 void parallel_for(int64_t tasks, int threads, F&& body) {
   threads = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, tasks)));
@@ -194,6 +327,30 @@ struct Scratch {
   std::vector<int32_t> idx;
 };
 
+#if EVICT3R_AMX
+// Pass 0 of the AMX path for one head: q^T scaled and rounded to bf16 (d, d+1) pairs, the allowed keys compacted
+// as rows [j][D] and the allowed values transposed [D][j] (bf16 bits, zeros beyond n).
+template <int D>
+void pack_amx(const float* qh, const uint16_t* kh, const uint16_t* vh, const int32_t* idx, int64_t m, int64_t m_pad,
+              int64_t n, int64_t n_pad, float scale, uint32_t* qt2, uint16_t* kc, uint16_t* vt) {
+  for (int dp = 0; dp < D / 2; ++dp) std::fill(qt2 + dp * m_pad + m, qt2 + (dp + 1) * m_pad, 0u);
+  for (int64_t r = 0; r < m; ++r)
+    for (int dp = 0; dp < D / 2; ++dp)
+      qt2[dp * m_pad + r] = bf16_bits(qh[r * D + 2 * dp] * scale) | (bf16_bits(qh[r * D + 2 * dp + 1] * scale) << 16);
+  for (int64_t j = 0; j < n_pad; ++j) {
+    if (j < n)
+      std::memcpy(kc + j * D, kh + static_cast<int64_t>(idx[j]) * D, D * sizeof(uint16_t));
+    else
+      std::fill(kc + j * D, kc + (j + 1) * D, uint16_t{0});
+  }
+  for (int dd = 0; dd < D; ++dd) {
+    uint16_t* row = vt + dd * n_pad;
+    for (int64_t j = 0; j < n; ++j) row[j] = vh[static_cast<int64_t>(idx[j]) * D + dd];
+    std::fill(row + n, row + n_pad, uint16_t{0});
+  }
+}
+#endif
+
 template <int D, typename KV>
 void attention(const float* q, const KV* k, const KV* v, const bool* allowed, int64_t h, int64_t m,
                int64_t c, bool with_totals, int threads, float* out, float* totals) {
@@ -224,17 +381,48 @@ void attention(const float* q, const KV* k, const KV* v, const bool* allowed, in
   float* const kp_all = scratch.kp.data();
   float* const vc_all = scratch.vc.data();
   float* const lse = scratch.lse.data();
+#if EVICT3R_AMX
+  constexpr bool kBits = std::is_same<KV, uint16_t>::value;
+  const bool amx = kBits && D % 32 == 0 && amx_granted();
+  // The AMX layouts live in the same buffers: qt2 [h][D/2][m_pad] pairs, kc [h][n_pad][D], vt [h][D][n_pad].
+  uint32_t* const qt2_all = reinterpret_cast<uint32_t*>(qt_all);
+  uint16_t* const kc_all = reinterpret_cast<uint16_t*>(kp_all);
+  uint16_t* const vt_all = reinterpret_cast<uint16_t*>(vc_all);
+#else
+  const bool amx = false;
+#endif
+  const int key_step = amx ? 32 : kKeyGroup;  // the chunk's keys are padded to a multiple of this
+
+  // Logits st[j][r] of head hh, query tile i0 and key chunk c0 (both passes use the same ones).
+  auto chunk_logits = [&](int64_t hh, int64_t i0, int64_t c0, int ncols, float* st) {
+#if EVICT3R_AMX
+    if (amx) {
+      amx_logits<D>(qt2_all + hh * (D / 2) * m_pad + i0, m_pad, kc_all + hh * n_pad * D + c0 * D, ncols, st);
+      return;
+    }
+#endif
+    tile_logits<D>(qt_all + hh * D * m_pad + i0, m_pad, kp_all + hh * n_pad * D + c0 * D, ncols, st);
+  };
 
   parallel_for(h, threads, [&](int64_t hh) {
-    float* qt = qt_all + hh * D * m_pad;
     const float* qh = q + hh * m * D;
+    const KV* kh = k + hh * c * D;
+    const KV* vh = v + hh * c * D;
+#if EVICT3R_AMX
+    if constexpr (kBits) {
+      if (amx) {
+        pack_amx<D>(qh, kh, vh, idx.data(), m, m_pad, n, n_pad, scale, qt2_all + hh * (D / 2) * m_pad,
+                    kc_all + hh * n_pad * D, vt_all + hh * D * n_pad);
+        return;
+      }
+    }
+#endif
+    float* qt = qt_all + hh * D * m_pad;
     for (int dd = 0; dd < D; ++dd) std::fill(qt + dd * m_pad + m, qt + (dd + 1) * m_pad, 0.0f);
     for (int64_t r = 0; r < m; ++r)
       for (int dd = 0; dd < D; ++dd) qt[dd * m_pad + r] = qh[r * D + dd] * scale;
     float* kp = kp_all + hh * n_pad * D;
     float* vc = vc_all + hh * n_pad * D;
-    const KV* kh = k + hh * c * D;
-    const KV* vh = v + hh * c * D;
     for (int64_t j = 0; j < n_pad; ++j) {
       float* kdst = kp + (j / kKeyGroup) * D * kKeyGroup + j % kKeyGroup;
       if (j < n) {
@@ -250,55 +438,46 @@ void attention(const float* q, const KV* k, const KV* v, const bool* allowed, in
   });
 
   parallel_for(h * q_tiles, threads, [&](int64_t task) {
+#if EVICT3R_AMX
+    if (amx) configure_tiles();
+#endif
     const int64_t hh = task / q_tiles, i0 = (task % q_tiles) * kQueryTile;
-    const float* qt = qt_all + hh * D * m_pad + i0;
-    const float* kp = kp_all + hh * n_pad * D;
     const float* vc = vc_all + hh * n_pad * D;
     alignas(64) float st[kKeyChunk * kQueryTile];
-    alignas(64) float o[kQueryTile * D] = {};
-    vf mx[kQueryVecs], den[kQueryVecs];
+    alignas(64) uint32_t sp[kKeyChunk / 2 * kQueryTile];  // the AMX path's probability pairs
+    alignas(64) float o[kQueryTile * D] = {};  // rows [r][d]; the AMX path keeps it transposed, [d][r]
+    vf mx[kQueryVecs], den[kQueryVecs], corr[kQueryVecs];
     for (int i = 0; i < kQueryVecs; ++i) mx[i] = splat(-std::numeric_limits<float>::infinity()), den[i] = vf{};
     for (int64_t c0 = 0; c0 < n; c0 += kKeyChunk) {
       const int valid = static_cast<int>(std::min<int64_t>(kKeyChunk, n - c0));
-      const int ncols = static_cast<int>(round_up(valid, kKeyGroup));
-      tile_logits<D>(qt, m_pad, kp + c0 * D, ncols, st);
-      vf cmax[kQueryVecs];
-      for (int i = 0; i < kQueryVecs; ++i) cmax[i] = mx[i];
-      for (int j = 0; j < valid; ++j)
-        for (int i = 0; i < kQueryVecs; ++i) cmax[i] = vmax(cmax[i], load(st + j * kQueryTile + i * kLanes));
-      for (int i = 0; i < kQueryVecs; ++i) {
-        if (any_differ(cmax[i], mx[i])) {  // some row's running max moves: rescale what it holds
-          vf corr = vexp(mx[i] - cmax[i]);
-          den[i] *= corr;
+      const int ncols = static_cast<int>(round_up(valid, key_step));
+      chunk_logits(hh, i0, c0, ncols, st);
+      const bool moved = softmax_chunk(st, valid, ncols, mx, den, corr);  // some row's running max moved
+#if EVICT3R_AMX
+      if (amx) {
+        if (moved)
+          for (int dd = 0; dd < D; ++dd)
+            for (int i = 0; i < kQueryVecs; ++i)
+              store(o + dd * kQueryTile + i * kLanes, load(o + dd * kQueryTile + i * kLanes) * corr[i]);
+        pair_probabilities(st, ncols, sp);
+        amx_pv<D>(vt_all + hh * D * n_pad + c0, n_pad, sp, ncols, o);
+        continue;
+      }
+#endif
+      if (moved)  // rescale what the rows hold
+        for (int i = 0; i < kQueryVecs; ++i)
           for (int l = 0; l < kLanes; ++l) {
-            if (corr[l] == 1.0f) continue;
+            if (corr[i][l] == 1.0f) continue;
             float* orow = o + (i * kLanes + l) * D;
-            for (int dd = 0; dd < D; dd += kLanes) store(orow + dd, load(orow + dd) * corr[l]);
+            for (int dd = 0; dd < D; dd += kLanes) store(orow + dd, load(orow + dd) * corr[i][l]);
           }
-          mx[i] = cmax[i];
-        }
-      }
-      vf chunk_sum[kQueryVecs] = {};
-      for (int j = 0; j < ncols; ++j) {
-        float* row = st + j * kQueryTile;
-        if (j >= valid) {  // padding keys of the chunk's last group
-          std::fill(row, row + kQueryTile, 0.0f);
-          continue;
-        }
-        for (int i = 0; i < kQueryVecs; ++i) {
-          vf e = vexp(load(row + i * kLanes) - mx[i]);
-          store(row + i * kLanes, e);
-          chunk_sum[i] += e;
-        }
-      }
-      for (int i = 0; i < kQueryVecs; ++i) den[i] += chunk_sum[i];
       tile_pv<D>(st, ncols, vc + c0 * D, o);
     }
     const int64_t rows = std::min<int64_t>(kQueryTile, m - i0);
     for (int64_t r = 0; r < rows; ++r) {
       const float dr = std::max(den[r / kLanes][r % kLanes], std::numeric_limits<float>::min());  // no key: 0
       float* dst = out + (hh * m + i0 + r) * D;
-      for (int dd = 0; dd < D; ++dd) dst[dd] = o[r * D + dd] / dr;
+      for (int dd = 0; dd < D; ++dd) dst[dd] = (amx ? o[dd * kQueryTile + r] : o[r * D + dd]) / dr;
       lse[hh * m_pad + i0 + r] = mx[r / kLanes][r % kLanes] + std::log(dr);
     }
     for (int64_t r = rows; r < kQueryTile; ++r) lse[hh * m_pad + i0 + r] = std::numeric_limits<float>::infinity();
@@ -307,15 +486,17 @@ void attention(const float* q, const KV* k, const KV* v, const bool* allowed, in
   if (!with_totals) return;
   std::fill(totals, totals + c, 0.0f);
   parallel_for(chunks, threads, [&](int64_t chunk) {
+#if EVICT3R_AMX
+    if (amx) configure_tiles();
+#endif
     const int64_t c0 = chunk * kKeyChunk;
     const int valid = static_cast<int>(std::min<int64_t>(kKeyChunk, n - c0));
-    const int ncols = static_cast<int>(round_up(valid, kKeyGroup));
+    const int ncols = static_cast<int>(round_up(valid, key_step));
     alignas(64) float st[kKeyChunk * kQueryTile];
     std::vector<vf> col(valid, vf{});
     for (int64_t hh = 0; hh < h; ++hh) {
-      const float* kp = kp_all + hh * n_pad * D + c0 * D;
       for (int64_t i0 = 0; i0 < m_pad; i0 += kQueryTile) {
-        tile_logits<D>(qt_all + hh * D * m_pad + i0, m_pad, kp, ncols, st);
+        chunk_logits(hh, i0, c0, ncols, st);
         vf shift[kQueryVecs], keep[kQueryVecs];  // padded query rows: lse = inf, and masked to exactly 0
         for (int i = 0; i < kQueryVecs; ++i) {
           shift[i] = load(lse + hh * m_pad + i0 + i * kLanes);
