@@ -57,6 +57,17 @@ def test_eviction_benchmark_prints_tables_with_sane_numbers(capsys, tmp_path):
     assert f"| none | - | {FRAMES * n} | {FRAMES} |" in text and "| 1.00 | " in text
 
 
+def test_eviction_benchmark_in_bf16_halves_the_kv_bytes(capsys, tmp_path):
+    out = tmp_path / "bench.json"
+    assert be.main(["--preset", "tiny", "--height", str(H), "--width", str(W), "--frames", "2", "--p", str(P),
+                    "--no-pin", "--dtype", "bfloat16", "--json", str(out)]) == 0
+    assert "OUR SIDE IN BF16" in capsys.readouterr().out
+    runs = _runs_by_policy(json.loads(out.read_text()))
+    cfg = config.tiny()
+    for r in runs.values():
+        assert r["kv_bytes_per_token"] == 2 * cfg.num_heads * cfg.head_dim * 2 and all(ms > 0 for ms in r["ms"])
+
+
 def test_helpers():
     assert be.slope([100.0, 1.0, 3.0, 5.0, 7.0]) == pytest.approx(2.0)
     assert be.slope([5.0, 1.0]) == 0.0

@@ -189,10 +189,14 @@ def child_jax(spec: dict) -> dict:
     rss_imports = current_rss_mb()
     cfg = config.preset(spec["preset"])
     h, w = spec["height"], spec["width"]
-    params = jax.device_put(load_params(spec["params"], cfg))
+    from evict3r_jax import model
+
+    dtype = jnp.dtype(spec.get("dtype", "float32"))
+    params = load_params(spec["params"], cfg)
+    params = jax.device_put(params if dtype == jnp.float32 else model.cast_params(params, dtype))
     budget = None if spec["budget"] is None else budgets.Budget(**spec["budget"])
     state = stream.init_state(cfg, (h, w), spec.get("capacity_frames"), policy=spec["policy"], budget=budget,
-                              temp=spec["temp"], headroom=spec["headroom"])
+                              temp=spec["temp"], headroom=spec["headroom"], dtype=dtype)
     alloc = cache.cache_bytes(state)
     capacity = int(state.kv.valid.shape[1])
     bps = budgets.bytes_per_slot(cfg, state.kv.dtype, state.eviction.cum.dtype)
@@ -352,13 +356,14 @@ def run_all(args, log=print) -> dict:
     version_start = code_version()
     result = dict(preset=args.preset, height=h, width=w, tokens_per_frame=n, frames=frames, horizon=horizon,
                   p=args.p, temp=args.temp, headroom=args.headroom, threads=args.threads, seed=args.seed,
+                  dtype=args.dtype,
                   cpus=sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None)
     try:
         t = time.perf_counter()
         params_path, sd_path, weights = make_params(cfg, args.seed, args.ev_src, workdir)
         result["weights"], result["params_s"] = weights, time.perf_counter() - t
         base = dict(preset=args.preset, height=h, width=w, seed=args.seed + 1, params=params_path, temp=args.temp,
-                    headroom=args.headroom)
+                    headroom=args.headroom, dtype=args.dtype)
         runs: dict = {"none": {}, "evict3r": {}, "window": {}, "official": {}}
         if not args.ev_only:
             for f in frames:
@@ -441,7 +446,9 @@ def format_report(r: dict) -> str:
     any_run = next(iter(runs["none"].values()), None) or next(
         (jx for jx, _ in runs["official"].values()), None)
     lines = [f"Eviction benchmark: preset {r['preset']} at {r['width']} wide x {r['height']} high, N = {n} tokens "
-             f"per frame; weights: {r['weights']}; temp {r['temp']:g}, headroom {r['headroom']:g}"]
+             f"per frame; weights: {r['weights']}; temp {r['temp']:g}, headroom {r['headroom']:g}"
+             + ("; OUR SIDE IN BF16 (the bf16 mode: bf16 matmuls and cache), the torch side float32"
+                if r.get("dtype", "float32") != "float32" else "")]
     if any_run is not None:
         lines.append(f"threads: every configuration in its own process, one at a time, pinned to CPUs {r['cpus']}: "
                      f"XLA's CPU pool ({any_run['jax_device']}) and, for the official code, torch with "
@@ -630,6 +637,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workdir", default=None, help="keep parameters, specs and per-run results here")
     ap.add_argument("--keep", action="store_true", help="keep the temporary work folder")
     ap.add_argument("--json", help="also write the results to this JSON file")
+    ap.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"),
+                    help="our side's dtype (bfloat16: the bf16 mode; the torch side stays float32)")
     args = ap.parse_args(argv)
 
     if args.child:
