@@ -604,3 +604,40 @@ def test_a_video_whose_frames_change_size_is_refused_at_the_change(tmp_path):
     assert first.original_size == (64, 48)
     with pytest.raises(eio.InputError, match=r"video .*switch\.ts is 96x48 but the first frame .* is 64x48"):
         list(frames)
+
+
+def test_read_ahead_keeps_order_raises_in_place_and_stops_when_closed():
+    import threading
+    import time
+
+    from evict3r_jax.io import read_ahead
+
+    assert list(read_ahead(iter(range(7)), depth=2)) == list(range(7))
+
+    def failing():
+        yield 1
+        yield 2
+        raise eio.InputError("frame 3 is corrupt")
+
+    got = []
+    with pytest.raises(eio.InputError, match="frame 3 is corrupt"):
+        for item in read_ahead(failing()):
+            got.append(item)
+    assert got == [1, 2]  # the items before the bad one all arrive first
+
+    pulled, closed = [], threading.Event()
+
+    def endless():
+        try:
+            for i in range(10**6):
+                pulled.append(i)
+                yield i
+        finally:
+            closed.set()
+
+    stream = read_ahead(endless(), depth=2)
+    assert next(stream) == 0
+    stream.close()
+    assert closed.wait(5)  # the source is closed once the consumer is
+    time.sleep(0.1)
+    assert len(pulled) <= 4  # it read at most depth (+ the one in hand) ahead

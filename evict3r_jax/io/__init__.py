@@ -13,7 +13,7 @@ centres, as upstream ``depth_to_cam_coords_points`` uses ``np.arange``). Rotatio
 inversion and unprojection are ``evict3r_jax.geometry``'s.
 """
 
-from evict3r_jax.io.frames import Frame, iter_frames
+from evict3r_jax.io.frames import Frame, iter_frames, read_ahead
 from evict3r_jax.io.inputs import (
     IMAGE_EXTENSIONS,
     VIDEO_EXTENSIONS,
@@ -92,6 +92,7 @@ __all__ = [
     "image_to_uint8",
     "is_image_file",
     "iter_frames",
+    "read_ahead",
     "iter_source_images",
     "iter_video_images",
     "list_frames",

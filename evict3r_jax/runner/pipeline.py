@@ -239,7 +239,7 @@ def stream(run: Run, start: StreamStart | None = None, progress: bool = True,
     used_names = {record.name for record in start.done}
     first = len(start.done)
     capacity_tokens = run.summary["cache"]["capacity_tokens_per_layer"]
-    compile_s, error = None, None
+    compile_s, error, frames = None, None, None
     bar = _progress_bar(run.opened.n_frames, first, progress)
     try:
         device = jax.devices()[0]
@@ -256,8 +256,9 @@ def stream(run: Run, start: StreamStart | None = None, progress: bool = True,
             tracker = tracking.Tracker.start(params, cfg, run.opened.image_size, run.track_points, o.track_mode)
         step_fn = jitted_step(cfg, o.camera_mode, plan.policy,  # collect only when tracking (tests patch this)
                               **({"collect": cfg.collected_layers} if tracker is not None else {}))
-        frames = eio.iter_frames(run.opened.source, mode=o.mode, target=o.size, stride=o.stride,
-                                 max_frames=o.max_frames, start=first)
+        # Read ahead on a thread: the next frame is decoded while this one steps (read_ms: the wait for it).
+        frames = eio.read_ahead(eio.iter_frames(run.opened.source, mode=o.mode, target=o.size, stride=o.stride,
+                                                max_frames=o.max_frames, start=first))
         for k in itertools.count(first):
             read_start = time.perf_counter()
             frame = next(frames, None)
@@ -297,6 +298,8 @@ def stream(run: Run, start: StreamStart | None = None, progress: bool = True,
     except BaseException as caught:  # noqa: BLE001 - includes KeyboardInterrupt; re-raised by finish()
         error = caught
     finally:
+        if frames is not None:
+            frames.close()  # stops the reader thread (an error or Ctrl-C can end the loop early)
         if bar is not None:
             bar.close()
         try:
