@@ -155,7 +155,8 @@ def build_parser() -> argparse.ArgumentParser:
     model.add_argument("--no-compilation-cache", action="store_true", help="do not keep compiled programs in "
                        "CACHE_DIR/xla (the cache makes later runs start in seconds)")
     model.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"), help="aggregator compute "
-                       "and KV-cache dtype (heads, norms and softmax stay float32)")
+                       "and KV-cache dtype (heads, norms and softmax stay float32); bfloat16 halves the cache and, "
+                       "on CPUs with AMX, runs about 1.6x faster (outputs within ~1e-2 of float32)")
     model.add_argument("--camera-mode", default="upstream", choices=("upstream", "per_iteration"),
                        help="camera-head cache: upstream inference() (default) or one cache per refinement "
                        "iteration (equals the clip forward)")
