@@ -150,7 +150,7 @@ def cache_attention_fn(kernel: str = "auto"):
     """The attention over the cache: ``"blocked"`` (``layers.blocked_attention``, XLA ops), ``"cpu"`` (the C++
     kernel of ``kernels.cpu_attention``, built on first use), ``"flash"`` (the Pallas kernel, statistic from the
     same kernel; interpret mode on CPU, for tests) or ``"auto"``: flash on GPU/TPU; on CPU the C++ kernel where
-    it can run this attention (f32, its head sizes, a compiler present), else blocked. All have the same
+    it can run this attention (f32 or bf16, its head sizes, a compiler present), else blocked. All have the same
     contract and give the same tokens."""
     if kernel not in ATTENTION_KERNELS:
         raise ValueError(f"attention kernel must be one of {ATTENTION_KERNELS}, got {kernel!r}")
