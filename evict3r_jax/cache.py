@@ -151,7 +151,7 @@ def cache_attention_fn(kernel: str = "auto"):
     kernel of ``kernels.cpu_attention``, built on first use), ``"flash"`` (the Pallas kernel, statistic from the
     same kernel; interpret mode on CPU, for tests) or ``"auto"``: flash on GPU/TPU; on CPU the C++ kernel where
     it can run this attention (f32 or bf16, its head sizes, a compiler present), else blocked. All have the same
-    contract and give the same tokens."""
+    contract and, in float32, give the same tokens (a bf16 cache on AMX runs bf16 arithmetic, as torch's does)."""
     if kernel not in ATTENTION_KERNELS:
         raise ValueError(f"attention kernel must be one of {ATTENTION_KERNELS}, got {kernel!r}")
     if kernel == "auto" and jax.default_backend() != "cpu":

@@ -144,8 +144,8 @@ def attend(q, k, v, allowed=None) -> Float[Array, "... h m d"]:
     """Softmax attention with the [..., m, c] scores materialised (short key axes: frames, DINO, camera).
 
     An unmasked call goes, on GPU, to ``jax.nn.dot_product_attention`` (cuDNN's fused kernel where the dtype
-    allows) and, on CPU, to the C++ kernel of ``kernels.cpu_attention`` where it can run (f32 or bf16, its head sizes, a
-    compiler present). Otherwise the einsum/softmax form, which XLA fuses; on CPU it measured faster than
+    allows) and, on CPU, to the C++ kernel of ``kernels.cpu_attention`` where it can run (f32 or bf16, its head
+    sizes, a compiler present). Otherwise the einsum/softmax form, which XLA fuses; on CPU it measured faster than
     dot_product_attention's XLA lowering (22 vs 57 ms for 6 heads x 1041 tokens on one core).
     """
     if allowed is None and q.ndim >= 3:
