@@ -106,6 +106,26 @@ def test_attention_kernels_give_the_blocked_step(tiny):
         cache.cache_attention_fn("nope")
 
 
+def test_bf16_step_runs_on_every_attention_kernel(tiny):
+    """The bf16 mode (a cache of uint16 bits) through each attention form: the blocked XLA one, the CPU kernel
+    and the Pallas kernel (interpret mode here; the GPU path). bf16 arithmetic differs between them, so they are
+    compared to the float32 step, within bf16 accuracy."""
+    from evict3r_jax import model
+
+    cfg, params = tiny
+    params16 = model.cast_params(params, jnp.bfloat16)
+    x = [jnp.asarray(f) for f in frames(3)]
+    reference = [np.asarray(o["depth"]) for o in stream.run_stream(params, cfg, x, capacity_frames=3)]
+    for attention in ("blocked", "cpu", "flash"):
+        state = stream.init_state(cfg, (42, 56), 3, dtype=jnp.bfloat16)
+        step_fn = stream.make_step(cfg, attention=attention)
+        depths = []
+        for f in x:
+            out, state = step_fn(params16, state, f)
+            depths.append(np.asarray(out["depth"]))
+        assert rel_err(np.stack(depths), np.stack(reference)) < 5e-2, attention
+
+
 def test_bf16_cache_is_stored_as_bits_and_survives_a_resume_point(tmp_path):
     """A bf16 KV cache keeps uint16 bits (XLA CPU has no in-place bf16 scatter); the value dtype is still bf16,
     the written slots decode to the bf16-rounded keys, and a resume point restores the bits exactly."""
