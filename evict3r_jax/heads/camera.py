@@ -6,6 +6,7 @@ mask over one token per frame; the streaming step uses the camera KV cache (``ca
 
 from __future__ import annotations
 
+import functools
 from typing import Callable
 
 import jax
@@ -45,6 +46,10 @@ def camera_head(p: dict, cfg: ModelConfig, last_layer_tokens: Float[Array, "... 
     """Pose encodings of every refinement iteration, [iterations, ..., s, 9], and the final attention state."""
     pose_tokens = layers.layer_norm(p["token_norm"], last_layer_tokens[..., 0, :], 1e-5)
     heads = cfg.camera_num_heads
+    # The trunk's blocks sliced once, outside the iteration loop, and unrolled: a scan over the stacked blocks
+    # dynamic-sliced (copied) every block's weights in every iteration, and these single-token matvecs are bound
+    # by reading the weights (streamvggt_1b: 401 -> 334 ms per frame, mid 24 -> 19 ms; the same numbers).
+    blocks = [jax.tree_util.tree_map(lambda a, j=j: a[j], p["trunk"]) for j in range(cfg.camera_trunk_depth)]
 
     def iteration(carry, it):
         enc, state = carry
@@ -52,15 +57,9 @@ def camera_head(p: dict, cfg: ModelConfig, last_layer_tokens: Float[Array, "... 
         module_input = layers.linear(p["embed_pose"], jnp.where(it == 0, empty, enc))
         shift, scale, gate = jnp.split(layers.linear(p["poseLN_modulation"], jax.nn.silu(module_input)), 3, -1)
         x = gate * (layers.layer_norm(None, pose_tokens, 1e-6) * (1 + scale) + shift) + pose_tokens
-
-        def trunk_block(carry, xs):
-            x, state = carry
-            bp, j = xs
-            core = lambda q, k, v: trunk_attention(q, k, v, j, it, state)
+        for j, bp in enumerate(blocks):
+            core = functools.partial(_trunk_core, trunk_attention, j, it, state)
             x, state = layers.block(bp, x, num_heads=heads, eps=1e-5, core=core)
-            return (x, state), None
-
-        (x, state), _ = jax.lax.scan(trunk_block, (x, state), (p["trunk"], jnp.arange(cfg.camera_trunk_depth)))
         # enc starts at 0, so the first iteration's 0 + delta equals upstream's "enc = delta" exactly.
         enc = enc + layers.mlp(p["pose_branch"], layers.layer_norm(p["trunk_norm"], x, 1e-5))
         return (enc, state), activate_pose(enc)
@@ -68,6 +67,10 @@ def camera_head(p: dict, cfg: ModelConfig, last_layer_tokens: Float[Array, "... 
     enc0 = jnp.zeros((*pose_tokens.shape[:-1], POSE_DIM), pose_tokens.dtype)
     (_, state), encs = jax.lax.scan(iteration, (enc0, state), jnp.arange(cfg.camera_iterations))
     return encs, state
+
+
+def _trunk_core(trunk_attention: TrunkAttention, block: int, it, state, q, k, v):
+    return trunk_attention(q, k, v, block, it, state)
 
 
 def clip_trunk_attention(frames: int) -> TrunkAttention:
