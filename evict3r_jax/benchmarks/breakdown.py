@@ -225,7 +225,9 @@ def jax_components(params: dict, cfg: ModelConfig, frame, state: cache.StreamSta
 
     stats_full = jnp.asarray(rng.uniform(0, 1, kv_after.valid.shape), jnp.float32)
     pol = eviction.get_policy("evict3r")
-    ev_state = stream.init_state(cfg, (h, w), policy="evict3r", budget=Budget.tokens(max(2 * n, capacity // 3)),
+    # A budget that evicts and fits the capacity with a frame to spare (at least frame 0, which is protected).
+    budget_tokens = max(n, min(max(2 * n, capacity // 3), capacity - n))
+    ev_state = stream.init_state(cfg, (h, w), policy="evict3r", budget=Budget.tokens(budget_tokens),
                                  capacity_tokens=capacity).eviction
 
     def evict(kv, ev, stats):
