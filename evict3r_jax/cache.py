@@ -173,7 +173,7 @@ def _cpu_attention_or_blocked(q, k, v, allowed, block: int, with_key_totals: boo
     """CPU "auto": decided at trace time from the operands' head size and dtypes."""
     from evict3r_jax.kernels import cpu_attention
 
-    if all(cpu_attention.available(q.shape[-1], x.dtype) for x in (q, k, v)):
+    if cpu_attention.fits(q, k, v):
         return cpu_attention.cache_attention(q, k, v, allowed, block, with_key_totals)
     return layers.blocked_attention(q, k, v, allowed, block, with_key_totals)
 
@@ -199,7 +199,7 @@ def global_attention_over_cache(frame_index: Int[Array, ""], key_block: int, wit
             token_id=kv.token_id.at[layer, slots].set(jnp.arange(n, dtype=jnp.int32), mode="drop"),
         )
         capacity = kv.valid.shape[1]
-        # The cache in its own dtype: each attention form widens a bf16 cache where it reads it.
+        # The cache in its own dtype: each attention form reads a bf16 cache as it needs it.
         out, totals = attention(q[0], from_storage(kv.k[layer]), from_storage(kv.v[layer]), kv.valid[layer],
                                 attention_block(capacity, key_block), with_stats)
         if with_stats:

@@ -152,7 +152,7 @@ def attend(q, k, v, allowed=None) -> Float[Array, "... h m d"]:
         if jax.default_backend() == "gpu":
             return fused_attention(q, k, v)
         if jax.default_backend() == "cpu" and _cpu_kernel_fits(q, k, v):
-            return _cpu_kernel_attention(q, k, v)  # bf16 operands too, computed in f32
+            return _cpu_kernel_attention(q, k, v)  # bf16 operands too (AMX tiles where the CPU has them)
     return _materialised_attention(q, k, v, allowed)
 
 
@@ -165,7 +165,7 @@ def _cpu_kernel_fits(q, k, v) -> bool:
     from evict3r_jax.kernels import cpu_attention
 
     same_lead = q.shape[:-2] == k.shape[:-2] == v.shape[:-2] and k.shape[-1] == v.shape[-1] == q.shape[-1]
-    return same_lead and all(cpu_attention.available(q.shape[-1], x.dtype) for x in (q, k, v))
+    return same_lead and cpu_attention.fits(q, k, v)
 
 
 @jax.custom_vjp

@@ -2,8 +2,9 @@
 
 ``cache_attention(q, k, v, allowed, block, with_key_totals)`` has the contract of ``layers.blocked_attention``
 (output [h, m, d] and Evict3R's per-key totals [c]) and is what ``cache.cache_attention_fn("auto")`` picks on
-the CPU when ``available()``: f32 or bf16 operands (computed in f32; a bf16 cache is widened while it is packed,
-never copied to f32 first), head dimension 16/32/64/128, a C++ compiler on the PATH (``$CXX`` or g++).
+the CPU when ``fits()``: f32 or bf16 operands (a bf16 cache is read as its bits: on AMX tiles where the CPU has
+them and the head size is a multiple of 32, else widened to f32 as it is packed), head dimension 16/32/64/128,
+a C++ compiler on the PATH (``$CXX`` or g++).
 Otherwise the blocked XLA attention is used, with the same results. The library is compiled once per source,
 compiler, jaxlib and CPU (``-march=native``) into ``$EVICT3R_KERNEL_CACHE`` (default ~/.cache/evict3r_jax/kernels).
 
@@ -107,6 +108,11 @@ def available(head_dim: int, dtype) -> bool:
     return head_dim in HEAD_DIMS and jnp.dtype(dtype) in DTYPES and _load() is None
 
 
+def fits(q, k, v) -> bool:
+    """Whether the kernel can run attention on these operands (head size and each one's dtype)."""
+    return all(available(q.shape[-1], x.dtype) for x in (q, k, v))
+
+
 def _threads() -> int:
     value = os.environ.get("EVICT3R_CPU_THREADS", "0")
     try:
@@ -144,7 +150,7 @@ def cache_attention(q: Float[Array, "h m d"], k: Float[Array, "h c d"], v: Float
     """(output [h, m, d], key totals [c] or None), as layers.blocked_attention; ``block`` is unused (the
     kernel gathers the allowed keys and works in its own chunks). Inference only: no derivative."""
     del block
-    if not available(q.shape[-1], q.dtype):
+    if not fits(q, k, v):
         raise ValueError(f"the CPU attention kernel cannot run head dimension {q.shape[-1]} in {q.dtype} "
                          f"({unavailable_reason() or 'f32/bf16 and head dimension in ' + str(HEAD_DIMS) + ' only'})")
     return _kernel_fn(with_key_totals)(q, k, v, allowed)
