@@ -15,7 +15,10 @@
 //
 // Logits are computed transposed, st[key][query], with vectors along the queries: the softmax's max and sum are
 // vertical vector ops, and P v then broadcasts 8 consecutive floats of one row of st (as a packed GEMM would).
-// The vectors are GCC vector extensions (16 floats), so the same source compiles for AVX-512, AVX2 or NEON.
+// The vectors are GCC vector extensions as wide as the target's registers (16 floats on AVX-512, 8 on AVX/AVX2,
+// 4 on NEON or SSE): a vector wider than the target is lowered to scalar code by GCC (on an AVX2 CPU a 16-float
+// build ran at 3.7 GFLOP/s, 20x below the XLA form), and the micro-kernels keep their accumulators within the
+// target's register file (16 vector registers on AVX2 and SSE, 32 on AVX-512 and NEON).
 //
 // Keys and values may be bfloat16 (the bf16 mode's cache, passed as its uint16 bits). On a CPU with AMX-BF16 (and
 // a head size that is a multiple of 32) both matmuls then run on the AMX tiles with f32 accumulation, as torch's
@@ -51,35 +54,63 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-typedef float vf __attribute__((vector_size(64)));
-typedef int32_t vi __attribute__((vector_size(64)));
-typedef float vf_unaligned __attribute__((vector_size(64), aligned(4)));
+#if defined(__AVX512F__)
+#define EVICT3R_LANES 16
+#define EVICT3R_VECTOR_REGISTERS 32
+#elif defined(__AVX__)
+#define EVICT3R_LANES 8
+#define EVICT3R_VECTOR_REGISTERS 16
+#elif defined(__aarch64__)
+#define EVICT3R_LANES 4
+#define EVICT3R_VECTOR_REGISTERS 32
+#else
+#define EVICT3R_LANES 4
+#define EVICT3R_VECTOR_REGISTERS 16
+#endif
 
-constexpr int kLanes = 16;
+constexpr int kLanes = EVICT3R_LANES;        // floats per vector
+typedef float vf __attribute__((vector_size(kLanes * 4)));
+typedef int32_t vi __attribute__((vector_size(kLanes * 4)));
+typedef float vf_unaligned __attribute__((vector_size(kLanes * 4), aligned(4)));
+
+constexpr bool kWideRegisterFile = EVICT3R_VECTOR_REGISTERS >= 32;
 constexpr int kQueryTile = 64;               // query rows per pass-1 task
 constexpr int kQueryVecs = kQueryTile / kLanes;
-constexpr int kRowGroup = 32;                // query rows per logits micro-kernel step (two vectors)
-constexpr int kKeyGroup = 8;                 // keys per logits micro-kernel step (eight broadcasts)
-constexpr int kPvRows = 8;                   // query rows per P v micro-kernel step (eight broadcasts)
+// The logits micro-kernel: kRowVecs query vectors times kKeyGroup keys (one broadcast each) of accumulators; the
+// P v micro-kernel: kPvRows query rows times two vectors of value columns. 16 accumulators where the register file
+// has 32 vectors, 8 where it has 16 (AVX2: 8 keys x 1 vector ran 1.5x faster than 4 keys x 2 vectors).
+#ifndef ROW_VECS
+#define ROW_VECS (kWideRegisterFile ? 2 : 1)
+#endif
+#ifndef KEY_GROUP
+#define KEY_GROUP 8
+#endif
+#ifndef PV_ROWS
+#define PV_ROWS (kWideRegisterFile ? 8 : 4)
+#endif
+constexpr int kRowVecs = ROW_VECS;           // query vectors per logits micro-kernel step
+constexpr int kRowGroup = kRowVecs * kLanes; // query rows per logits micro-kernel step
+constexpr int kKeyGroup = KEY_GROUP;         // keys per logits micro-kernel step (a divisor of KEY_CHUNK)
+constexpr int kPvRows = PV_ROWS;             // query rows per P v micro-kernel step
 #ifndef KEY_CHUNK
 #define KEY_CHUNK 128
 #endif
 constexpr int kKeyChunk = KEY_CHUNK;         // keys per chunk: st [128][64] and a value panel stay in L1/L2
 
-// One row of D keys or values as f32: a copy, or bf16 (the high half of a float32) widened 16 lanes at a time.
+// One row of D keys or values as f32: a copy, or bf16 (the high half of a float32) widened a vector at a time.
 template <int D>
 inline void widen_row(const float* src, float* dst) {
   std::memcpy(dst, src, D * sizeof(float));
 }
 
-typedef uint16_t vh16 __attribute__((vector_size(32)));
-typedef uint32_t vu __attribute__((vector_size(64)));
+typedef uint16_t vh __attribute__((vector_size(kLanes * 2)));
+typedef uint32_t vu __attribute__((vector_size(kLanes * 4)));
 
 template <int D>
 inline void widen_row(const uint16_t* src, float* dst) {
-  static_assert(D % 16 == 0, "head dimension must be a multiple of 16");
-  for (int dd = 0; dd < D; dd += 16) {
-    vh16 half;
+  static_assert(D % kLanes == 0, "head dimension must be a multiple of the vector width");
+  for (int dd = 0; dd < D; dd += kLanes) {
+    vh half;
     std::memcpy(&half, src + dd, sizeof(half));
     const vu bits = __builtin_convertvector(half, vu) << 16;
     std::memcpy(dst + dd, &bits, sizeof(bits));
@@ -132,21 +163,19 @@ void tile_logits(const float* qt, int64_t ldq, const float* kp, int ncols, float
   for (int g = 0; g < ncols / kKeyGroup; ++g) {
     const float* kg = kp + g * D * kKeyGroup;
     for (int r0 = 0; r0 < kQueryTile; r0 += kRowGroup) {
-      vf acc[kKeyGroup][2] = {};
+      vf acc[kKeyGroup][kRowVecs] = {};
       for (int dd = 0; dd < D; ++dd) {
-        vf q0 = load(qt + dd * ldq + r0), q1 = load(qt + dd * ldq + r0 + kLanes);
+        vf qv[kRowVecs];
+        for (int i = 0; i < kRowVecs; ++i) qv[i] = load(qt + dd * ldq + r0 + i * kLanes);
 #pragma GCC unroll 8
         for (int jj = 0; jj < kKeyGroup; ++jj) {
           float kv = kg[dd * kKeyGroup + jj];
-          acc[jj][0] += kv * q0;
-          acc[jj][1] += kv * q1;
+          for (int i = 0; i < kRowVecs; ++i) acc[jj][i] += kv * qv[i];
         }
       }
 #pragma GCC unroll 8
-      for (int jj = 0; jj < kKeyGroup; ++jj) {
-        store(st + (g * kKeyGroup + jj) * kQueryTile + r0, acc[jj][0]);
-        store(st + (g * kKeyGroup + jj) * kQueryTile + r0 + kLanes, acc[jj][1]);
-      }
+      for (int jj = 0; jj < kKeyGroup; ++jj)
+        for (int i = 0; i < kRowVecs; ++i) store(st + (g * kKeyGroup + jj) * kQueryTile + r0 + i * kLanes, acc[jj][i]);
     }
   }
 }
@@ -224,6 +253,7 @@ inline uint32_t bf16_bits(float x) {
 }
 
 #if EVICT3R_AMX
+static_assert(kLanes == 16, "the AMX path's tiles are 16 floats wide");
 // The process may use the AMX tile state once Linux grants it (once per process); each thread loads the tile
 // configuration before its first tile instruction. Tiles 0-3: 16x16 f32 accumulators (one per 16-query block),
 // tile 4: the A operand (16 rows x 32 bf16), tile 5: the B operand (16 pairs x 16 columns).
