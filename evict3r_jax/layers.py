@@ -14,6 +14,8 @@ import jax.numpy as jnp
 from flax import nnx
 from jaxtyping import Array, Float, Int
 
+from evict3r_jax import hardware
+
 # Additive value for masked attention logits: finite, so a fully masked row gives a uniform (not NaN) softmax,
 # and so large that exp() underflows to exactly 0 next to any real logit, as upstream's finfo.min mask does.
 MASK_VALUE = -1e30
@@ -69,12 +71,19 @@ def stacked_blocks(n: int, dim: int, num_heads: int, mlp_ratio: float, qk_norm: 
 def linear(p: dict, x: Float[Array, "... i"]) -> Float[Array, "... o"]:
     """x @ kernel + bias in the kernel's dtype. A bf16 kernel multiplies bf16 inputs with float32 accumulation
     (the bias added in float32) and rounds the result to bf16, as torch autocast does; asking for the float32
-    accumulator is also what puts the dot on oneDNN's bf16 (AMX) path on CPU: 5-6x the f32 rate here, where a
-    dot with a bf16 result ran slower than f32. The residual stream, norms and softmax stay float32."""
+    accumulator is also what puts the dot on oneDNN's bf16 (AMX) path on CPU: 5-6x the f32 rate there, where a
+    dot with a bf16 result ran slower than f32. On a CPU without fast bf16 dots (``hardware.fast_bf16_matmul``)
+    the bf16-rounded operands are multiplied as f32: a product of two bf16 values is exact in f32, so this is the
+    same arithmetic (f32 sums, in another order) at the f32 rate. The residual stream, norms and softmax stay
+    float32."""
     kernel = p["kernel"]
     if kernel.dtype == jnp.float32:
         return jnp.einsum("...i,io->...o", x.astype(kernel.dtype), kernel) + p["bias"]
-    y = jnp.einsum("...i,io->...o", x.astype(kernel.dtype), kernel, preferred_element_type=jnp.float32)
+    xb = x.astype(kernel.dtype)
+    if hardware.fast_bf16_matmul():
+        y = jnp.einsum("...i,io->...o", xb, kernel, preferred_element_type=jnp.float32)
+    else:
+        y = jnp.einsum("...i,io->...o", xb.astype(jnp.float32), kernel.astype(jnp.float32))
     return (y + p["bias"].astype(jnp.float32)).astype(kernel.dtype)
 
 

@@ -126,3 +126,31 @@ def test_fused_attention_equals_attend():
         q, k, v = (jnp.asarray(rng.normal(size=shape).astype(np.float32)) for _ in range(3))
         np.testing.assert_allclose(np.asarray(layers.fused_attention(q, k, v)), np.asarray(layers.attend(q, k, v)),
                                    atol=1e-5)
+
+
+def test_bf16_linear_same_arithmetic_either_form(monkeypatch):
+    """A bf16 linear runs as a native bf16 dot (AMX CPUs, GPU) or as an f32 dot of the bf16-rounded operands
+    (other CPUs). Both are bf16 products summed in f32: they agree to one bf16 rounding of the result, and both
+    lie within bf16 rounding of the float64 product of the rounded operands."""
+    from evict3r_jax import hardware
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.standard_normal((3, 37, 96)), jnp.float32)
+    p = {"kernel": jnp.asarray(rng.standard_normal((96, 40)) / 10, jnp.bfloat16),
+         "bias": jnp.asarray(rng.standard_normal(40), jnp.float32)}
+    exact = (np.asarray(x.astype(jnp.bfloat16), np.float64) @ np.asarray(p["kernel"], np.float64)
+             + np.asarray(p["bias"], np.float64))
+    outs = {}
+    for choice in ("native", "f32"):
+        monkeypatch.setenv("EVICT3R_BF16_MATMUL", choice)
+        hardware.fast_bf16_matmul.cache_clear()
+        y = layers.linear(p, x)
+        assert y.dtype == jnp.bfloat16
+        outs[choice] = np.asarray(y, np.float64)
+        np.testing.assert_allclose(outs[choice], exact, rtol=2 ** -8, atol=2 ** -8 * np.abs(exact).max())
+    hardware.fast_bf16_matmul.cache_clear()
+    np.testing.assert_allclose(outs["native"], outs["f32"], rtol=2 ** -7, atol=1e-3)
+    monkeypatch.setenv("EVICT3R_BF16_MATMUL", "fast")
+    with pytest.raises(ValueError, match="EVICT3R_BF16_MATMUL"):
+        hardware.fast_bf16_matmul()
+    hardware.fast_bf16_matmul.cache_clear()

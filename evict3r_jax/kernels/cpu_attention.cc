@@ -74,7 +74,10 @@ typedef int32_t vi __attribute__((vector_size(kLanes * 4)));
 typedef float vf_unaligned __attribute__((vector_size(kLanes * 4), aligned(4)));
 
 constexpr bool kWideRegisterFile = EVICT3R_VECTOR_REGISTERS >= 32;
-constexpr int kQueryTile = 64;               // query rows per pass-1 task
+#ifndef QUERY_TILE
+#define QUERY_TILE 64
+#endif
+constexpr int kQueryTile = QUERY_TILE;       // query rows per pass-1 task
 constexpr int kQueryVecs = kQueryTile / kLanes;
 // The logits micro-kernel: kRowVecs query vectors times kKeyGroup keys (one broadcast each) of accumulators; the
 // P v micro-kernel: kPvRows query rows times two vectors of value columns. 16 accumulators where the register file

@@ -28,6 +28,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
+from evict3r_jax import hardware
+
 logger = logging.getLogger("evict3r_jax.kernels")
 
 SOURCE = Path(__file__).with_name("cpu_attention.cc")
@@ -38,23 +40,11 @@ HEAD_DIMS = (16, 32, 64, 128)
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-w")
 
 
-def _cpu_signature() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("flags", "Features")):
-                return line
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or platform.machine()
-
-
 def _library_path(compiler: str) -> Path:
     version = subprocess.run([compiler, "--version"], capture_output=True, text=True, check=True).stdout
     import jaxlib
 
-    parts = [SOURCE.read_text(), " ".join(FLAGS), version, jaxlib.__version__, _cpu_signature()]
+    parts = [SOURCE.read_text(), " ".join(FLAGS), version, jaxlib.__version__, hardware.cpu_flags_line()]
     key = hashlib.sha256("\n".join(parts).encode()).hexdigest()[:16]
     root = Path(os.environ.get("EVICT3R_KERNEL_CACHE", Path.home() / ".cache" / "evict3r_jax" / "kernels"))
     return root.expanduser() / f"cpu_attention-{key}.so"
