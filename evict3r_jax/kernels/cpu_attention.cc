@@ -10,8 +10,8 @@
 // evicted slot costs nothing and no block needs a mask), and the work is split over heads x query tiles.
 //
 //   pass 0  per head: q^T scaled, the allowed keys packed 8 at a time, the allowed values compacted
-//   pass 1  per (head, 64-query tile): online softmax over 128-key chunks -> out, and each row's log-sum-exp
-//   pass 2  (with_totals) per 128-key chunk: exp(s - lse) summed over heads and queries -> totals
+//   pass 1  per (head, 64-query tile): online softmax over key chunks (64 or 128 keys) -> out, and each row's log-sum-exp
+//   pass 2  (with_totals) per key chunk: exp(s - lse) summed over heads and queries -> totals
 //
 // Logits are computed transposed, st[key][query], with vectors along the queries: the softmax's max and sum are
 // vertical vector ops, and P v then broadcasts 8 consecutive floats of one row of st (as a packed GEMM would).
@@ -95,10 +95,14 @@ constexpr int kRowVecs = ROW_VECS;           // query vectors per logits micro-k
 constexpr int kRowGroup = kRowVecs * kLanes; // query rows per logits micro-kernel step
 constexpr int kKeyGroup = KEY_GROUP;         // keys per logits micro-kernel step (a divisor of KEY_CHUNK)
 constexpr int kPvRows = PV_ROWS;             // query rows per P v micro-kernel step
+// Keys per chunk: a chunk's logits st [chunk][64] and its values stay near the core between the two matmuls. 128
+// on AVX-512 (measured there: 256 was 5% slower); 64 elsewhere: on AVX2 (AMD EPYC, 32 KiB L1) st and the values
+// of a 128-key chunk (32 KiB each) spilled out of L1 and P v ran at half the logits' rate; 64 keys made the whole
+// attention 1.3x faster (6x1041 queries over 8192 keys: 174 -> 132 ms, two alternating runs).
 #ifndef KEY_CHUNK
-#define KEY_CHUNK 128
+#define KEY_CHUNK (kWideRegisterFile ? 128 : 64)
 #endif
-constexpr int kKeyChunk = KEY_CHUNK;         // keys per chunk: st [128][64] and a value panel stay in L1/L2
+constexpr int kKeyChunk = KEY_CHUNK;
 
 // One row of D keys or values as f32: a copy, or bf16 (the high half of a float32) widened a vector at a time.
 template <int D>
