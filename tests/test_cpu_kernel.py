@@ -178,3 +178,36 @@ def test_unmasked_attend_uses_the_kernel_and_keeps_the_xla_derivative():
     assert cpu_attention.TARGET not in str(jax.make_jaxpr(layers.attend)(q, k, v, jnp.ones((45, 45), bool)))
     q24 = jnp.ones((1, 2, 5, 24))
     assert cpu_attention.TARGET not in str(jax.make_jaxpr(layers.attend)(q24, q24, q24))
+
+
+_OTHER_WIDTH = """
+import jax, jax.numpy as jnp, numpy as np
+from evict3r_jax import layers
+from evict3r_jax.kernels import cpu_attention
+assert cpu_attention.unavailable_reason() is None, cpu_attention.unavailable_reason()
+rng = np.random.default_rng(1)
+for h, m, c, d, frac in [(2, 37, 256, 16, 0.6), (2, 70, 512, 64, 0.45)]:
+    q, k, v = (jnp.asarray(rng.normal(size=s), jnp.float32) for s in ((h, m, d), (h, c, d), (h, c, d)))
+    allowed = jnp.asarray(rng.uniform(size=c) < frac)
+    out, tot = cpu_attention.cache_attention(q, k, v, allowed, 256, True)
+    ref_out, ref_tot = layers.blocked_attention(q, k, v, allowed, 256, True)
+    for got, want in ((out, ref_out), (tot, ref_tot)):
+        err = float(np.abs(np.asarray(got) - np.asarray(want)).max() / np.abs(np.asarray(want)).max())
+        assert err < 1e-5, (h, m, c, d, err)
+print("ok")
+"""
+
+
+@pytest.mark.skipif(__import__("platform").machine() != "x86_64", reason="builds for -march=x86-64")
+def test_other_vector_width_matches_blocked_attention(tmp_path):
+    """The kernel built for plain x86-64 (SSE2: 4-float vectors and 16 registers, the shapes NEON builds also use;
+    this machine's build covers its own width): same outputs as the XLA form. In a subprocess, since a process
+    registers one kernel library."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, EVICT3R_KERNEL_MARCH="x86-64", EVICT3R_KERNEL_CACHE=str(tmp_path))
+    result = subprocess.run([sys.executable, "-c", _OTHER_WIDTH], env=env, capture_output=True, text=True,
+                            timeout=300)
+    assert result.returncode == 0 and result.stdout.strip().endswith("ok"), result.stderr[-2000:]

@@ -37,7 +37,10 @@ TARGET = "evict3r_cache_attention"            # keys and values f32
 TARGET_BF16 = "evict3r_cache_attention_bf16"  # keys and values bf16 (q is f32 in both)
 DTYPES = (jnp.float32, jnp.bfloat16)
 HEAD_DIMS = (16, 32, 64, 128)
-FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-w")
+# The target: this CPU by default; EVICT3R_KERNEL_MARCH (a gcc -march value) builds for another one, e.g.
+# x86-64 (SSE2: the 4-float vectors of NEON builds), which the tests use to check the other vector widths.
+MARCH = os.environ.get("EVICT3R_KERNEL_MARCH", "native")
+FLAGS = ("-O3", f"-march={MARCH}", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-w")
 
 
 def _library_path(compiler: str) -> Path:
