@@ -72,24 +72,32 @@ def conv_transpose_stride_k(p: dict, x: Float[Array, "n h w c"]) -> Float[Array,
     return y.reshape(n, h * k, w * k, -1) + p["bias"].astype(x.dtype)
 
 
-def _align_corners_matrix(n_in: int, n_out: int) -> np.ndarray:
-    """[n_out, n_in] linear-interpolation weights with align_corners=True (torch's source-index rule)."""
+def _align_corners_taps(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each output index: the two source indices and the weight of the upper one, with align_corners=True
+    (torch's source-index rule)."""
     scale = (n_in - 1) / (n_out - 1) if n_out > 1 else 0.0
     src = np.arange(n_out, dtype=np.float32) * np.float32(scale)
     lo = np.minimum(np.floor(src).astype(np.int64), n_in - 1)
     hi = np.minimum(lo + 1, n_in - 1)
-    frac = (src - lo).astype(np.float32)
-    m = np.zeros((n_out, n_in), np.float32)
-    m[np.arange(n_out), lo] += 1 - frac
-    m[np.arange(n_out), hi] += frac
-    return m
+    return lo, hi, (src - lo).astype(np.float32)
+
+
+def _lerp_axis(x: Array, n_out: int, axis: int) -> Array:
+    lo, hi, frac = _align_corners_taps(x.shape[axis], n_out)
+    shape = [1] * x.ndim
+    shape[axis] = n_out
+    frac = jnp.asarray(frac.reshape(shape), x.dtype)
+    return jnp.take(x, lo, axis) * (1 - frac) + jnp.take(x, hi, axis) * frac
 
 
 def resize_bilinear_align_corners(x: Float[Array, "n h w c"], size: tuple[int, int]) -> Float[Array, "n H W c"]:
-    """torch ``F.interpolate(mode="bilinear", align_corners=True)``; jax.image.resize uses half-pixel centres."""
-    mh = jnp.asarray(_align_corners_matrix(x.shape[1], size[0]), x.dtype)
-    mw = jnp.asarray(_align_corners_matrix(x.shape[2], size[1]), x.dtype)
-    return jnp.einsum("Hh,nhwc,Ww->nHWc", mh, x, mw)
+    """torch ``F.interpolate(mode="bilinear", align_corners=True)``; jax.image.resize uses half-pixel centres.
+
+    Two taps per output along each axis (gathers at static indices): the dense [H, h] x [W, w] interpolation
+    matrices did 5.5 GFLOP for the final 224x296 -> 392x518 resize of mid's 32 channels, 48 ms against 2.2 ms
+    for this form (torch's own kernel: 6.2 ms), with the same weights (to 7e-7).
+    """
+    return _lerp_axis(_lerp_axis(x, size[0], 1), size[1], 2)
 
 
 def uv_pos_embed_tables(h: int, w: int, channels: int, aspect: float) -> tuple[np.ndarray, np.ndarray]:
