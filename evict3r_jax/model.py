@@ -36,7 +36,36 @@ class StreamVGGT(nnx.Module):
 
 
 STACKED_GROUPS = ("aggregator/frame_blocks/", "aggregator/global_blocks/", "aggregator/patch_embed/blocks/",
-                  "camera_head/trunk/", *track.STACKED_GROUPS)
+                  *track.STACKED_GROUPS)
+CAMERA_TRUNK = ("camera_head", "trunk")
+
+
+def split_stacked_camera_trunk(flat: dict[tuple, object]) -> dict[tuple, object]:
+    """Params stored before the camera trunk got one parameter set per block (``camera_head/trunk/attn/...``
+    with the blocks on a leading axis) in today's layout (``camera_head/trunk/<block>/attn/...``). ``flat`` maps
+    key tuples to arrays; anything else passes through, so a tree already in today's layout is unchanged."""
+    out = {}
+    for path, leaf in flat.items():
+        if path[:2] == CAMERA_TRUNK and len(path) > 2 and not isinstance(path[2], int) and not str(path[2]).isdigit():
+            for j in range(leaf.shape[0]):
+                out[(*CAMERA_TRUNK, j, *path[2:])] = leaf[j]
+        else:
+            out[path] = leaf
+    return out
+
+
+def stacked_camera_trunk_paths(flat: dict[tuple, object]) -> dict[tuple, object]:
+    """The inverse for abstract leaves (``jax.ShapeDtypeStruct``): what a checkpoint in the stacked layout holds."""
+    out, blocks = {}, {}
+    for path, leaf in flat.items():
+        if path[:2] == CAMERA_TRUNK and len(path) > 3:
+            blocks.setdefault((*CAMERA_TRUNK, *path[3:]), []).append(leaf)
+        else:
+            out[path] = leaf
+    for path, leaves in blocks.items():
+        out[path] = jax.ShapeDtypeStruct((len(leaves), *leaves[0].shape), leaves[0].dtype,
+                                         sharding=getattr(leaves[0], "sharding", None))
+    return out
 
 
 def init_params(cfg: ModelConfig, seed: int = 0) -> dict:

@@ -50,6 +50,7 @@ def _tree_from_npz(path: str | os.PathLike, abstract: dict, what: str, prefix: s
     with np.load(path) as npz:
         stored = {k[len(prefix):]: npz[k] for k in npz.files if k.startswith(prefix)}
         outside = [k for k in npz.files if not k.startswith(prefix)]
+    stored = _split_stacked_camera_trunk(stored)
     names = {_path_name(p): leaf for p, leaf in jax.tree_util.tree_flatten_with_path(abstract)[0]}
     missing = sorted(set(names) - set(stored))
     extra = sorted(outside + [prefix + k for k in set(stored) - set(names)])
@@ -58,6 +59,12 @@ def _tree_from_npz(path: str | os.PathLike, abstract: dict, what: str, prefix: s
         raise ValueError(f"{path} does not fit {what}: missing {missing[:5]}, extra {extra[:5]}, "
                          f"wrong shape {wrong[:5]}")
     return jax.tree_util.tree_map_with_path(lambda p, leaf: stored[_path_name(p)].astype(leaf.dtype), abstract)
+
+
+def _split_stacked_camera_trunk(stored: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """npz files written before the camera trunk got one parameter set per block (model.split_stacked_camera_trunk)."""
+    flat = model.split_stacked_camera_trunk({tuple(name.split("/")): v for name, v in stored.items()})
+    return {"/".join(map(str, path)): v for path, v in flat.items()}
 
 
 def load_params(source: str | os.PathLike, cfg: config.ModelConfig) -> dict:

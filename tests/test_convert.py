@@ -134,6 +134,41 @@ def test_checkpoint_in_parts_round_trips_and_older_single_item_ones_still_load(t
         load_checkpoint(tmp_path / "parts")
 
 
+def test_checkpoints_with_the_stacked_camera_trunk_still_load(tmp_path, tiny_sd):
+    """Params saved before the camera trunk got one parameter set per block (its blocks stacked on a leading
+    axis) load into today's layout, block by block the same arrays: orbax single item, orbax parts, npz."""
+    import json
+
+    import orbax.checkpoint as ocp
+
+    from evict3r_jax import pretrained
+    from weights_convert import checkpoint
+
+    cfg, sd = tiny_sd
+    params, _ = convert_state_dict(sd, cfg)
+    params = jax.tree_util.tree_map(np.asarray, params)
+    trunk = params["camera_head"]["trunk"]
+    assert sorted(trunk) == list(range(cfg.camera_trunk_depth))
+    stacked = {**params, "camera_head": {**params["camera_head"],
+                                         "trunk": jax.tree_util.tree_map(lambda *b: np.stack(b), *trunk.values())}}
+    single = tmp_path / "single"
+    single.mkdir()
+    with ocp.Checkpointer(ocp.StandardCheckpointHandler()) as ckpt:
+        ckpt.save(single / checkpoint.PARAMS_DIR, args=ocp.args.StandardSave(stacked))
+    (single / checkpoint.CONFIG_FILE).write_text(json.dumps(checkpoint.config_to_dict(cfg)))
+    # In parts: save_checkpoint writes whatever tree it is given, so a stacked tree gives the old parts layout.
+    save_checkpoint(tmp_path / "parts", stacked, cfg, part_bytes=4096)
+    npz = pretrained.save_params_npz(tmp_path / "stacked.npz", stacked)
+    loaded = [load_checkpoint(single)[0], load_checkpoint(tmp_path / "parts")[0], pretrained.load_params(npz, cfg)]
+    for restored in loaded:
+        assert jax.tree_util.tree_structure(restored) == jax.tree_util.tree_structure(params)
+        for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(restored)):
+            np.testing.assert_array_equal(a, np.asarray(b))
+    # Today's layout passes through the upgrade unchanged.
+    flat = {tuple(k.key for k in p): v for p, v in jax.tree_util.tree_flatten_with_path(params)[0]}
+    assert model.split_stacked_camera_trunk(flat).keys() == flat.keys()
+
+
 def test_pth_and_safetensors_files_load_to_the_same_params(tmp_path, tiny_sd):
     torch = pytest.importorskip("torch")
     from safetensors.numpy import save_file

@@ -103,7 +103,7 @@ def load_checkpoint(directory: str | os.PathLike, sharding: jax.sharding.Shardin
 
     Every leaf is restored with an explicit sharding (default: replicated on the first device).
     """
-    from evict3r_jax.model import abstract_params
+    from evict3r_jax.model import abstract_params, split_stacked_camera_trunk, stacked_camera_trunk_paths
 
     directory = os.path.abspath(os.fspath(directory))
     cfg_path = os.path.join(directory, CONFIG_FILE)
@@ -115,20 +115,32 @@ def load_checkpoint(directory: str | os.PathLike, sharding: jax.sharding.Shardin
     target = jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sharding),
                                     abstract_params(cfg))
     parts_path = os.path.join(directory, PARTS_FILE)
+    wanted = _leaf_paths(target)
+    # Checkpoints written before the camera trunk got one parameter set per block hold it stacked: restored in
+    # that layout, then split (model.split_stacked_camera_trunk).
+    legacy = stacked_camera_trunk_paths(wanted)
     with _checkpointer() as ckpt:
         if not os.path.exists(parts_path):  # one orbax item (checkpoints written before the parts)
-            return ckpt.restore(os.path.join(directory, PARAMS_DIR), args=ocp.args.StandardRestore(target)), cfg
+            item = os.path.join(directory, PARAMS_DIR)
+            try:
+                return ckpt.restore(item, args=ocp.args.StandardRestore(target)), cfg
+            except (ValueError, KeyError, TypeError):
+                if legacy == wanted:
+                    raise
+                stacked = ckpt.restore(item, args=ocp.args.StandardRestore(_nest(legacy)))
+                return _nest(split_stacked_camera_trunk(_leaf_paths(stacked))), cfg
         with open(parts_path) as f:
             parts = [[tuple(path) for path in names] for names in json.load(f)["parts"]]
-        wanted = _leaf_paths(target)
         stored = {path for names in parts for path in names}
-        if stored != set(wanted):
+        expected = legacy if stored == set(legacy) else wanted
+        if stored != set(expected):
             show = lambda paths: sorted(".".join(map(str, p)) for p in paths)[:5]  # noqa: E731
             raise ValueError(f"{directory}: its parts do not hold the params of its config "
                              f"(missing {show(set(wanted) - stored)}, extra {show(stored - set(wanted))})")
         restored = {}
         for i, names in enumerate(parts):
             part = ckpt.restore(os.path.join(directory, PARAMS_DIR, f"part_{i:03d}"),
-                                args=ocp.args.StandardRestore(_nest({n: wanted[n] for n in names})))
+                                args=ocp.args.StandardRestore(_nest({n: expected[n] for n in names})))
             restored.update(_leaf_paths(part))
+    restored = split_stacked_camera_trunk(restored)
     return _nest({n: restored[n] for n in wanted}), cfg

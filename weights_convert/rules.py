@@ -46,7 +46,6 @@ _STACKED_BLOCKS = [
     (r"aggregator\.frame_blocks", "aggregator/frame_blocks"),
     (r"aggregator\.global_blocks", "aggregator/global_blocks"),
     (r"aggregator\.patch_embed\.blocks", "aggregator/patch_embed/blocks"),
-    (r"camera_head\.trunk", "camera_head/trunk"),
 ]
 
 
@@ -127,6 +126,9 @@ RULES: list[Rule] = [
     Rule(r"aggregator\.patch_embed\.proj\.bias", "aggregator/patch_embed/proj/bias", "copy"),
     *[Rule(rf"{src}\.(?P<layer>\d+)\.{part}", f"{dst}/{target}", layout)
       for src, dst in _STACKED_BLOCKS for part, target, layout in _BLOCK_PARTS],
+    # The camera trunk keeps one parameter set per block (heads/camera.py says why): the block index is a path key.
+    *[Rule(rf"camera_head\.trunk\.(?P<block>\d+)\.{part}", f"camera_head/trunk/{{block}}/{target}", layout)
+      for part, target, layout in _BLOCK_PARTS],
     Rule(r"camera_head\.empty_pose_tokens", "camera_head/empty_pose_tokens", "copy"),
     Rule(r"camera_head\.(?P<m>token_norm|trunk_norm)\.weight", "camera_head/{m}/scale", "copy"),
     Rule(r"camera_head\.(?P<m>token_norm|trunk_norm)\.bias", "camera_head/{m}/bias", "copy"),

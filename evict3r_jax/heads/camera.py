@@ -26,8 +26,12 @@ TrunkAttention = Callable[[Array, Array, Array, Array, Array, object], tuple[Arr
 class CameraHead(nnx.Module):
     def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
         dim = 2 * cfg.embed_dim
-        self.trunk = layers.stacked_blocks(cfg.camera_trunk_depth, dim, cfg.camera_num_heads,
-                                           cfg.camera_mlp_ratio, qk_norm=False, init_value=0.01, rngs=rngs)
+        # One parameter set per trunk block (not stacked for a scan, as the aggregator's are): the head runs every
+        # block in each of its iterations on a single token, so it is bound by reading the weights, and a slice
+        # a[j] of stacked weights is a copy XLA makes on every call (two mid blocks on one token: 24 ms from the
+        # stacked tree, 2.6 ms from per-block arrays).
+        self.trunk = nnx.List([layers.Block(dim, cfg.camera_num_heads, cfg.camera_mlp_ratio, qk_norm=False,
+                                            init_value=0.01, rngs=rngs) for _ in range(cfg.camera_trunk_depth)])
         self.token_norm = nnx.LayerNorm(dim, rngs=rngs)
         self.trunk_norm = nnx.LayerNorm(dim, rngs=rngs)
         self.empty_pose_tokens = nnx.Param(jnp.zeros((1, 1, POSE_DIM)))
@@ -46,10 +50,8 @@ def camera_head(p: dict, cfg: ModelConfig, last_layer_tokens: Float[Array, "... 
     """Pose encodings of every refinement iteration, [iterations, ..., s, 9], and the final attention state."""
     pose_tokens = layers.layer_norm(p["token_norm"], last_layer_tokens[..., 0, :], 1e-5)
     heads = cfg.camera_num_heads
-    # The trunk's blocks sliced once, outside the iteration loop, and unrolled: a scan over the stacked blocks
-    # dynamic-sliced (copied) every block's weights in every iteration, and these single-token matvecs are bound
-    # by reading the weights (streamvggt_1b: 401 -> 334 ms per frame, mid 24 -> 19 ms; the same numbers).
-    blocks = [jax.tree_util.tree_map(lambda a, j=j: a[j], p["trunk"]) for j in range(cfg.camera_trunk_depth)]
+    # The trunk's blocks unrolled inside the iteration loop, each read from its own arrays (see CameraHead).
+    blocks = [p["trunk"][j] for j in range(cfg.camera_trunk_depth)]
 
     def iteration(carry, it):
         enc, state = carry
