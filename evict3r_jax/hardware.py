@@ -38,3 +38,26 @@ def fast_bf16_matmul() -> bool:
     if jax.default_backend() != "cpu":
         return True
     return "amx_bf16" in cpu_flags_line().split()
+
+
+def release_free_heap() -> bool:
+    """Give the C heap's free pages back to the OS (glibc ``malloc_trim``); False where there is no glibc.
+
+    Compiling the step leaves hundreds of MiB of freed LLVM/XLA memory in the heap, still resident: mid's step at
+    P = 0.1 (a 4096-token cache) took the process from 451 to 1056 MiB. Trimmed once after the compile (about
+    0.2 s) it fell to 717 MiB, and 16 streamed frames then peaked at 871 MiB instead of 1262, so the compile itself
+    is the process peak. Call it after compiling, not per frame.
+    """
+    import ctypes
+    import ctypes.util
+
+    if platform.system() != "Linux":
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):  # not glibc (musl has no malloc_trim)
+        return False
+    trim.argtypes = [ctypes.c_size_t]
+    trim(0)
+    return True

@@ -1,5 +1,7 @@
 """Per-op parity against upstream-made goldens (tests/golden/ops.npz): about 1e-5 per op."""
 
+import os
+
 import numpy as np
 import jax.numpy as jnp
 import pytest
@@ -154,3 +156,22 @@ def test_bf16_linear_same_arithmetic_either_form(monkeypatch):
     with pytest.raises(ValueError, match="EVICT3R_BF16_MATMUL"):
         hardware.fast_bf16_matmul()
     hardware.fast_bf16_matmul.cache_clear()
+
+
+def test_release_free_heap_gives_freed_pages_back():
+    """After a fragmenting alloc/free pattern (every 16th block kept, so glibc cannot shrink the heap's top on its
+    own), release_free_heap returns the freed blocks' pages: the process's resident memory falls."""
+    from evict3r_jax import hardware
+
+    def resident_mib():
+        return int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+    blocks = [bytearray(64 * 1024) for _ in range(4096)]  # 256 MiB of heap blocks (below glibc's mmap threshold)
+    kept = blocks[::16]
+    del blocks
+    before = resident_mib()
+    if not hardware.release_free_heap():
+        pytest.skip("no glibc malloc_trim here")
+    after = resident_mib()
+    assert before - after > 100, (before, after)
+    assert len(kept) == 256

@@ -184,7 +184,7 @@ def child_jax(spec: dict) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from evict3r_jax import budgets, cache, config, stream
+    from evict3r_jax import budgets, cache, config, hardware, stream
 
     rss_imports = current_rss_mb()
     cfg = config.preset(spec["preset"])
@@ -209,6 +209,7 @@ def child_jax(spec: dict) -> dict:
     compiled = lowered.compile()
     t2 = time.perf_counter()
     del lowered, frame0
+    hardware.release_free_heap()  # as the tool does after compiling (runner/pipeline.py)
     rss_compiled, peak_compiled = current_rss_mb(), peak_rss_mb()
     rec = dict(ms=[], cpu_ms=[], valid=[], valid_before=[], evicted=[], clipped=[], overflow=[], rss=[], peak_rss=[],
                pose_enc=[])

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evict3r_jax import config as config_lib
-from evict3r_jax import stream
+from evict3r_jax import hardware, stream
 from evict3r_jax.config import ModelConfig
 
 OUTPUTS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")
@@ -194,6 +194,7 @@ def time_jax(params: dict, cfg: ModelConfig, frames: np.ndarray, camera_mode: st
     t1 = time.perf_counter()
     compiled = lowered.compile()
     t2 = time.perf_counter()
+    hardware.release_free_heap()  # as the tool does after compiling (runner/pipeline.py)
     out, _ = compiled(params, state, frames_d[0])  # first execution, on a throw-away state (it is donated)
     jax.block_until_ready(out)
     t3 = time.perf_counter()

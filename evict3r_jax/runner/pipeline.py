@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from evict3r_jax import config as config_lib
+from evict3r_jax import hardware
 from evict3r_jax import io as eio
 from evict3r_jax.runner import outputs as out
 from evict3r_jax.runner import resume as resume_lib
@@ -274,6 +275,7 @@ def stream(run: Run, start: StreamStart | None = None, progress: bool = True,
                 compile_start = time.perf_counter()
                 step_fn = step_fn.lower(params, state, pixels).compile()
                 compile_s = time.perf_counter() - compile_start
+                hardware.release_free_heap()  # the compiler's freed memory, before the stream's buffers grow
                 logger.info("compiled the step in %.1f s", compile_s)
             step_start = time.perf_counter()
             outputs, state = step_fn(params, state, pixels)
