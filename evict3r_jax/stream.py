@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from evict3r_jax import aggregator, cache, eviction, model
+from evict3r_jax import aggregator, cache, eviction, hardware, model
 from evict3r_jax.budgets import Budget, plan_cache
 from evict3r_jax.config import ModelConfig
 from evict3r_jax.heads import camera
@@ -192,4 +192,7 @@ def run_stream(params: dict, cfg: ModelConfig, frames: Iterable[Array], capacity
             raise ValueError(f"frame {i}: the KV cache holds {state.kv.valid.shape[1]} tokens per layer and "
                              f"policy 'none' evicts nothing")
         out, state = step_fn(params, state, frame)
+        if i == 0:  # the first call compiled the step: its freed memory back to the OS (hardware.release_free_heap)
+            jax.block_until_ready(out)
+            hardware.release_free_heap()
         yield out
