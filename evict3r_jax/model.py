@@ -46,7 +46,7 @@ def split_stacked_camera_trunk(flat: dict[tuple, object]) -> dict[tuple, object]
     key tuples to arrays; anything else passes through, so a tree already in today's layout is unchanged."""
     out = {}
     for path, leaf in flat.items():
-        if path[:2] == CAMERA_TRUNK and len(path) > 2 and not isinstance(path[2], int) and not str(path[2]).isdigit():
+        if path[:2] == CAMERA_TRUNK and len(path) > 2 and not str(path[2]).isdigit():
             for j in range(leaf.shape[0]):
                 out[(*CAMERA_TRUNK, j, *path[2:])] = leaf[j]
         else:
