@@ -102,3 +102,19 @@ def test_official_comparison_runs(capsys, tmp_path):
         # equal budgets: the per-layer cache lengths after each eviction are equal
         for lt, lj in zip(th["lengths_after"], jx["valid"]):
             assert lt == lj
+
+
+def test_sweep_table_compares_one_program_with_each_budget_alone(capsys, tmp_path):
+    out = tmp_path / "bench.json"
+    assert be.main(["--preset", "tiny", "--height", str(H), "--width", str(W), "--frames", "4", "--p", "0.5,0.3",
+                    "--sweep", "--no-pin", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "5. Budget sweep: P = 0.5, 0.3 in one vmapped program" in text
+    assert "| sweep (one program) |" in text and "sweep / the costliest budget alone:" in text
+    runs = [r for r in json.loads(out.read_text())["runs"] if r.get("table") == "sweep"]
+    singles, sweep = [r for r in runs if not r["sweep"]], [r for r in runs if r["sweep"]]
+    assert len(singles) == 2 and len(sweep) == 1
+    assert [b["value"] for b in sweep[0]["sweep"]] == [0.5, 0.3]
+    assert sweep[0]["capacity"] == max(r["capacity"] for r in singles)   # every member at the largest plan
+    for r in runs:
+        assert len(r["ms"]) == 4 and all(ms > 0 for ms in r["ms"]) and not any(r["overflow"])

@@ -194,14 +194,22 @@ def child_jax(spec: dict) -> dict:
     dtype = jnp.dtype(spec.get("dtype", "float32"))
     params = load_params(spec["params"], cfg)
     params = jax.device_put(params if dtype == jnp.float32 else model.cast_params(params, dtype))
-    budget = None if spec["budget"] is None else budgets.Budget(**spec["budget"])
-    state = stream.init_state(cfg, (h, w), spec.get("capacity_frames"), policy=spec["policy"], budget=budget,
-                              temp=spec["temp"], headroom=spec["headroom"], dtype=dtype)
+    members = spec.get("sweep")  # budget specs: one vmapped program stepping every budget (sweep.make_sweep_step)
+    if members:
+        from evict3r_jax import sweep
+
+        state = sweep.init_sweep(cfg, (h, w), spec["policy"], [budgets.Budget(**b) for b in members],
+                                 temp=spec["temp"], headroom=spec["headroom"], dtype=dtype)
+        step_fn = sweep.make_sweep_step(cfg, spec["policy"])
+    else:
+        budget = None if spec["budget"] is None else budgets.Budget(**spec["budget"])
+        state = stream.init_state(cfg, (h, w), spec.get("capacity_frames"), policy=spec["policy"], budget=budget,
+                                  temp=spec["temp"], headroom=spec["headroom"], dtype=dtype)
+        step_fn = stream.make_step(cfg, policy=spec["policy"])
     alloc = cache.cache_bytes(state)
-    capacity = int(state.kv.valid.shape[1])
+    capacity = int(state.kv.valid.shape[-1])
     bps = budgets.bytes_per_slot(cfg, state.kv.dtype, state.eviction.cum.dtype)
     kv_bytes_per_token = 2 * cfg.num_heads * cfg.head_dim * jnp.dtype(state.kv.dtype).itemsize
-    step_fn = stream.make_step(cfg, policy=spec["policy"])
     frame0 = jax.device_put(make_frame(0, h, w, spec["seed"]))
     t0 = time.perf_counter()
     lowered = step_fn.lower(params, state, frame0)
@@ -222,17 +230,19 @@ def child_jax(spec: dict) -> dict:
         rec["ms"].append(1e3 * (time.perf_counter() - s))
         rec["cpu_ms"].append(1e3 * (time.process_time() - c))
         st = jax.device_get(out["stats"])
-        rec["valid"].append(np.asarray(st["valid_tokens"]).tolist())
-        rec["valid_before"].append(np.asarray(st["valid_before_eviction"]).tolist())
-        rec["evicted"].append(np.asarray(st.get("evicted", np.zeros(cfg.depth, int))).tolist())
-        rec["clipped"].append(int(np.asarray(st.get("clipped", 0)).sum()))
         rec["overflow"].append(bool(np.asarray(st["overflow"]).any()))
+        if not members:  # per-layer figures of one stream (a sweep's have a leading member axis)
+            rec["valid"].append(np.asarray(st["valid_tokens"]).tolist())
+            rec["valid_before"].append(np.asarray(st["valid_before_eviction"]).tolist())
+            rec["evicted"].append(np.asarray(st.get("evicted", np.zeros(cfg.depth, int))).tolist())
+            rec["clipped"].append(int(np.asarray(st.get("clipped", 0)).sum()))
         if spec.get("record_outputs"):
             rec["pose_enc"].append(np.asarray(out["pose_enc"], np.float64).tolist())
         del out, frame
         rec["rss"].append(current_rss_mb())
         rec["peak_rss"].append(peak_rss_mb())
-    return dict(kind="jax", policy=spec["policy"], budget=spec["budget"], frames=spec["frames"], capacity=capacity,
+    return dict(kind="jax", policy=spec["policy"], budget=spec.get("budget"), sweep=members, frames=spec["frames"],
+                capacity=capacity,
                 tokens_per_frame=cfg.tokens_per_frame(h, w), depth=cfg.depth, bytes_per_slot=int(bps),
                 kv_bytes_per_token=int(kv_bytes_per_token), alloc_bytes={k: int(v) for k, v in alloc.items()},
                 lower_s=t1 - t0, compile_s=t2 - t1, rss_after_imports=rss_imports, rss_after_compile=rss_compiled,
@@ -398,6 +408,17 @@ def run_all(args, log=print) -> dict:
                                         weights_seed=args.seed, threads=args.threads),
                                    workdir, f"official comparison, torch {label}, {f} frames", log)
                     runs["official"][(f, p)] = (jx, th)
+        if args.sweep:  # table 5: one vmapped program over the --p budgets against each budget's own stream
+            f = max(args.ev_frames or frames)
+            members = [_budget_spec(p, f) for p in args.p]
+            runs["sweep"] = dict(
+                frames=f,
+                singles={p: run_child(dict(base, policy="evict3r", budget=b, frames=f), workdir,
+                                      f"sweep comparison, evict3r P={p} alone, {f} frames", log)
+                         for p, b in zip(args.p, members)},
+                sweep=run_child(dict(base, policy="evict3r", sweep=members, frames=f), workdir,
+                                f"sweep comparison, evict3r P={','.join(map(str, args.p))} in one program, {f} frames",
+                                log))
         result["runs"] = runs
         result["total_s"] = time.perf_counter() - t_all
         result["loadavg"] = dict(start=load_start, end=os.getloadavg() if load_start else None)
@@ -588,9 +609,42 @@ def format_report(r: dict) -> str:
         lines.append("  cache lengths: the code's per-layer cache after each frame's eviction (frames 0..T-2) against "
                      "our valid tokens; torch peak K+V: its cache with the frame appended; torch RSS includes the "
                      "frame list and every frame's outputs, which inference() keeps.")
+    if "sweep" in runs:
+        lines += [""] + _sweep_table(runs["sweep"], runs["official"])
     lines.append("")
     lines.append(f"total wall time {r['total_s']:.0f} s (parameters {r['params_s']:.0f} s)")
     return "\n".join(lines)
+
+
+def _sweep_table(sw: dict, official: dict) -> list[str]:
+    """Table 5: the sweep program against each budget's own stream (and the official code's runs, if any)."""
+    f, singles, one = sw["frames"], sw["singles"], sw["sweep"]
+    lines = [f"5. Budget sweep: P = {', '.join(f'{p:g}' for p in singles)} in one vmapped program (policy evict3r, "
+             f"capacity of the largest plan for every member) against each budget streamed alone, {f} frames, "
+             "mean ms per frame over frames 1..; each in its own process."]
+    rows = []
+    for p, run in singles.items():
+        th = official.get((f, p), (None, None))[1]
+        rows.append([f"P={p:g} alone", str(run["capacity"]), f"{mean_after_first(run['ms']):.0f}",
+                     f"{mean_after_first(run['cpu_ms']):.0f}", f"{run['peak_rss'][-1]:.0f}",
+                     f"{mean_after_first(th['ms']):.0f}" if th else "-"])
+    sum_ms = sum(mean_after_first(r["ms"]) for r in singles.values())
+    sum_cpu = sum(mean_after_first(r["cpu_ms"]) for r in singles.values())
+    ths = [official.get((f, p), (None, None))[1] for p in singles]
+    sum_th = sum(mean_after_first(t["ms"]) for t in ths) if all(ths) else None
+    rows.append(["sum of the budgets alone", "-", f"{sum_ms:.0f}", f"{sum_cpu:.0f}", "-",
+                 f"{sum_th:.0f}" if sum_th else "-"])
+    ms, cpu = mean_after_first(one["ms"]), mean_after_first(one["cpu_ms"])
+    rows.append(["sweep (one program)", str(one["capacity"]), f"{ms:.0f}", f"{cpu:.0f}", f"{one['peak_rss'][-1]:.0f}",
+                 "-"])
+    lines += _table(["run", "capacity slots/layer", "ms/frame", "CPU ms/frame", "peak RSS MiB",
+                     "official code ms/frame (table 3)"], rows)
+    largest = max(singles.values(), key=lambda r: mean_after_first(r["cpu_ms"]))
+    lines.append(f"  sweep / the costliest budget alone: {ms / mean_after_first(largest['ms']):.2f} by wall, "
+                 f"{cpu / mean_after_first(largest['cpu_ms']):.2f} by CPU; sweep / sum of the budgets alone: "
+                 f"{ms / sum_ms:.2f} by wall, {cpu / sum_cpu:.2f} by CPU"
+                 + (f"; the official code's runs summed / sweep: {sum_th / ms:.2f} by wall" if sum_th else ""))
+    return lines
 
 
 def _jsonable(r: dict) -> dict:
@@ -606,6 +660,9 @@ def _jsonable(r: dict) -> dict:
                     flat.append(dict(v, table="memory" if pol == "evict3r" else "exact_scores"))
     for (f, p), (jx, th) in runs["official"].items():
         flat += [dict(jx, table="official"), dict(th, table="official")]
+    if "sweep" in runs:
+        flat += [dict(v, table="sweep") for v in runs["sweep"]["singles"].values()]
+        flat.append(dict(runs["sweep"]["sweep"], table="sweep"))
     return dict(r, runs=flat)
 
 
@@ -631,6 +688,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="src/ of StreamVGGT with the five Evict3R files applied: table 3 (official code)")
     ap.add_argument("--ev-frames", type=_int_list, default=None, help="frame counts for table 3 (--frames)")
     ap.add_argument("--ev-only", action="store_true", help="with --ev-src: table 3 only")
+    ap.add_argument("--sweep", action="store_true",
+                    help="table 5: the --p budgets in one vmapped program (sweep.make_sweep_step, policy evict3r) "
+                         "against each budget alone, at the largest --ev-frames (or --frames); with --ev-src also "
+                         "against the official code's runs of table 3")
     ap.add_argument("--separate-runs", action="store_true", help="a process per (budget, frames), not per budget")
     ap.add_argument("--threads", type=int, default=2, help="CPUs to pin to and torch intra-op threads (2)")
     ap.add_argument("--no-pin", action="store_true", help="do not restrict the processes to --threads CPUs")
