@@ -18,6 +18,9 @@ Tables (every figure measured in this one run; ratios are against rows of the sa
      ``none`` against ``inference(frames, eviction=False)``.
   4. With ``--exact-scores off``: ``window`` (no statistic: the blocked attention skips its second, log-sum-exp
      pass) against ``evict3r`` at the same budgets and capacities: the cost of the exact statistic.
+  5. With ``--sweep``: the ``--p`` budgets as one vmapped program (``sweep.make_sweep_step``, policy ``evict3r``,
+     every member at the largest budget's capacity) against each budget streamed alone, at the largest
+     ``--ev-frames`` (or ``--frames``); with ``--ev-src`` the official code's runs of table 3 beside them.
 
 Every configuration runs in a fresh subprocess (so its peak RSS is its own), one at a time, all pinned to the same
 ``--threads`` CPUs: XLA's CPU thread pool and torch's intra-op threads (``torch.set_num_threads``, one inter-op
