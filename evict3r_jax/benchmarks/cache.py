@@ -626,14 +626,13 @@ def _sweep_table(sw: dict, official: dict) -> list[str]:
              f"capacity of the largest plan for every member) against each budget streamed alone, {f} frames, "
              "mean ms per frame over frames 1..; each in its own process."]
     rows = []
-    for p, run in singles.items():
-        th = official.get((f, p), (None, None))[1]
+    ths = [official.get((f, p), (None, None))[1] for p in singles]  # the official code's run per budget, if any
+    for (p, run), th in zip(singles.items(), ths):
         rows.append([f"P={p:g} alone", str(run["capacity"]), f"{mean_after_first(run['ms']):.0f}",
                      f"{mean_after_first(run['cpu_ms']):.0f}", f"{run['peak_rss'][-1]:.0f}",
                      f"{mean_after_first(th['ms']):.0f}" if th else "-"])
     sum_ms = sum(mean_after_first(r["ms"]) for r in singles.values())
     sum_cpu = sum(mean_after_first(r["cpu_ms"]) for r in singles.values())
-    ths = [official.get((f, p), (None, None))[1] for p in singles]
     sum_th = sum(mean_after_first(t["ms"]) for t in ths) if all(ths) else None
     rows.append(["sum of the budgets alone", "-", f"{sum_ms:.0f}", f"{sum_cpu:.0f}", "-",
                  f"{sum_th:.0f}" if sum_th else "-"])
