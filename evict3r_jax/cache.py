@@ -178,6 +178,30 @@ def _cpu_attention_or_blocked(q, k, v, allowed, block: int, with_key_totals: boo
     return layers.blocked_attention(q, k, v, allowed, block, with_key_totals)
 
 
+def layer_attention_fn(kernel: str = "auto"):
+    """``cache_attention_fn(kernel)`` over one layer of the stored cache: (q [h, m, d], k and v [L, h, C, Dh] as
+    stored, valid [L, C], layer, block, with_key_totals). The CPU kernel reads the layer where it lies (a layer
+    sliced out of the cache is a copy: at 14336 slots about 40 ms a step on the mid config); the other forms take
+    it sliced out."""
+    attention = cache_attention_fn(kernel)
+
+    def sliced(q, k, v, valid, layer, block, with_key_totals):
+        return attention(q, from_storage(k[layer]), from_storage(v[layer]), valid[layer], block, with_key_totals)
+
+    if attention is layers.blocked_attention or kernel == "flash" or (kernel == "auto" and
+                                                                      jax.default_backend() != "cpu"):
+        return sliced
+    from evict3r_jax.kernels import cpu_attention
+
+    def in_place(q, k, v, valid, layer, block, with_key_totals):
+        values = [jax.ShapeDtypeStruct(x.shape[1:], value_dtype(x.dtype)) for x in (k, v)]
+        if kernel == "cpu" or cpu_attention.fits(q, *values):  # "cpu" raises its own error where it cannot run
+            return cpu_attention.cache_attention_at(q, k, v, valid, layer, block, with_key_totals)
+        return sliced(q, k, v, valid, layer, block, with_key_totals)
+
+    return in_place
+
+
 def global_attention_over_cache(frame_index: Int[Array, ""], key_block: int, with_stats: bool,
                                 kernel: str = "auto"):
     """Streaming global attention: write the frame's keys/values into free slots, attend over all valid slots.
@@ -185,7 +209,7 @@ def global_attention_over_cache(frame_index: Int[Array, ""], key_block: int, wit
     The attention state is (cache, stats [L, C]); with ``with_stats`` each layer's row of ``stats`` receives
     the per-key statistic of this step, computed blockwise and exactly (``cache_attention_fn(kernel)``).
     """
-    attention = cache_attention_fn(kernel)
+    attention = layer_attention_fn(kernel)
 
     def core(q, k, v, layer, state):
         kv, stats = state
@@ -200,8 +224,7 @@ def global_attention_over_cache(frame_index: Int[Array, ""], key_block: int, wit
         )
         capacity = kv.valid.shape[1]
         # The cache in its own dtype: each attention form reads a bf16 cache as it needs it.
-        out, totals = attention(q[0], from_storage(kv.k[layer]), from_storage(kv.v[layer]), kv.valid[layer],
-                                attention_block(capacity, key_block), with_stats)
+        out, totals = attention(q[0], kv.k, kv.v, kv.valid, layer, attention_block(capacity, key_block), with_stats)
         if with_stats:
             stats = stats.at[layer].set(totals)
         return out[None], (kv, stats)

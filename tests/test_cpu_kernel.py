@@ -62,6 +62,42 @@ def test_one_allowed_key_copies_its_value():
     assert float(tot[77]) == pytest.approx(11.0) and float(jnp.abs(tot).sum()) == pytest.approx(11.0)
 
 
+
+def _stacked_cache(layers_, h, c, d, seed, dtype=jnp.float32):
+    rng = np.random.default_rng(seed)
+    k, v = (jnp.asarray(rng.normal(size=(layers_, h, c, d)) * 1.5, dtype) for _ in range(2))
+    valid = jnp.asarray(rng.uniform(size=(layers_, c)) < rng.uniform(0.05, 1.0, size=(layers_, 1)))
+    return k, v, valid
+
+
+def test_layer_in_place_equals_its_slice_and_vmaps_over_stacked_caches():
+    """cache_attention_at reads layer ``layer`` of the whole cache; under vmap (a sweep of stacked caches, one
+    traced layer index) every member reads its own layer of its own cache."""
+    h, m, c, d, L, B = 2, 21, 512, 32, 3, 3
+    q = jnp.asarray(np.random.default_rng(0).normal(size=(B, h, m, d)), jnp.float32)
+    caches = [_stacked_cache(L, h, c, d, seed) for seed in range(B)]
+    at = jax.jit(cpu_attention.cache_attention_at, static_argnums=(5, 6))
+    for layer in range(L):
+        k, v, valid = caches[0]
+        out, tot = at(q[0], k, v, valid, jnp.int32(layer), 256, True)
+        ref_out, ref_tot = _blocked(q[0], k[layer], v[layer], valid[layer], 256, True)
+        assert _rel(out, ref_out) < 1e-5 and _rel(tot, ref_tot) < 1e-5
+    k, v, valid = (jnp.stack(x) for x in zip(*caches))
+    swept = jax.jit(jax.vmap(lambda q_, k_, v_, a_, layer: cpu_attention.cache_attention_at(q_, k_, v_, a_, layer,
+                                                                                             256, True),
+                             in_axes=(0, 0, 0, 0, None)))
+    for layer in (0, 2):
+        out, tot = swept(q, k, v, valid, jnp.int32(layer))
+        for b in range(B):
+            ref_out, ref_tot = _blocked(q[b], k[b, layer], v[b, layer], valid[b, layer], 256, True)
+            assert _rel(out[b], ref_out) < 1e-5 and _rel(tot[b], ref_tot) < 1e-5
+    # A bf16 cache as its uint16 storage reads the same values as the bf16 cache.
+    kb, vb = (cache.to_storage(x.astype(jnp.bfloat16), jnp.uint16) for x in caches[0][:2])
+    bits_out, _ = at(q[0], kb, vb, caches[0][2], jnp.int32(1), 256, False)
+    ref_out, _ = _kernel(q[0], caches[0][0][1].astype(jnp.bfloat16), caches[0][1][1].astype(jnp.bfloat16),
+                         caches[0][2][1], 256, False)
+    np.testing.assert_array_equal(np.asarray(bits_out), np.asarray(ref_out))
+
 def test_vmap_over_budgets_equals_loop():
     """A sweep: each member's mask, shared q/k/v; the batching rule calls the kernel once per member."""
     q, k, v, _ = _inputs(2, 30, 512, 32, 1.0)

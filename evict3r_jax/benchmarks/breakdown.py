@@ -86,8 +86,9 @@ def heavy_ops(jaxpr, multiplicity: int = 1, found: dict | None = None) -> dict:
                 found[op] = found.get(op, 0) + m
         elif name == "while":
             heavy_ops(eqn.params["body_jaxpr"], multiplicity, found)  # trip count unknown: counted once
-        elif name == "ffi_call" and eqn.params["target_name"] == cpu_attention.TARGET:
-            heavy_ops(_cpu_kernel_as_blocked(eqn), multiplicity, found)
+        elif name == "ffi_call" and eqn.params["target_name"] in (cpu_attention.TARGET, cpu_attention.TARGET_BF16):
+            one, members = _cpu_kernel_as_blocked(eqn)
+            heavy_ops(one, multiplicity * members, found)
         else:  # pjit, custom_jvp/vjp, custom_vmap ("call"), remat
             for key in ("jaxpr", "call_jaxpr", "fun_jaxpr", "call"):
                 if key in eqn.params:
@@ -97,13 +98,17 @@ def heavy_ops(jaxpr, multiplicity: int = 1, found: dict | None = None) -> dict:
 
 def _cpu_kernel_as_blocked(eqn):
     """The C++ attention counted as the XLA form it replaces (over the cache: the blocked attention's matmuls
-    over every block of the capacity), so FLOPs and own-shape rates compare with that form."""
-    q, k, v, allowed = (jax.ShapeDtypeStruct(x.aval.shape, x.aval.dtype) for x in eqn.invars)
+    over every block of the capacity), so FLOPs and own-shape rates compare with that form: one attention per
+    member of the call (q [M, h, m, d]) over one slab of keys ([S, h, c, d]). Returns (jaxpr, members)."""
+    q, k, v, allowed, _ = (x.aval for x in eqn.invars)
+    members = q.shape[0]
+    q, k, v = (jax.ShapeDtypeStruct(x.shape[1:], jnp.float32) for x in (q, k, v))
+    allowed = jax.ShapeDtypeStruct(allowed.shape[1:], allowed.dtype)
     with_totals = dict(eqn.params["attributes"])["with_totals"]
     block = cache.attention_block(k.shape[1], cache.ATTENTION_BLOCK)
     if k.shape[1] % block:  # an unmasked frame/DINOv2 attention (layers.attend): the materialised form
-        return jax.make_jaxpr(layers._materialised_attention)(q, k, v)
-    return jax.make_jaxpr(lambda *xs: layers.blocked_attention(*xs, block, with_totals))(q, k, v, allowed)
+        return jax.make_jaxpr(layers._materialised_attention)(q, k, v), members
+    return jax.make_jaxpr(lambda *xs: layers.blocked_attention(*xs, block, with_totals))(q, k, v, allowed), members
 
 
 def _time(fn: Callable, args: tuple, repeats: int) -> tuple[float, float]:

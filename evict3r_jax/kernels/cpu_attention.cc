@@ -1,8 +1,10 @@
 // Attention over the key cache for the CPU, as one XLA FFI custom call (built by cpu_attention.py).
 //
-// Same contract as layers.blocked_attention: q [h, m, d], k and v [h, c, d], allowed [c];
+// Per member, the contract of layers.blocked_attention: q [h, m, d], k and v [h, c, d], allowed [c];
 // out [h, m, d] = softmax(q k^T / sqrt(d)) v over the allowed keys, and (with_totals) the Evict3R key
-// statistic totals[j] = sum_q mean_h p[h, q, j] (0 for keys not allowed).
+// statistic totals[j] = sum_q mean_h p[h, q, j] (0 for keys not allowed). The call takes M members' queries
+// [M, h, m, d] and S slabs of keys, values and masks ([S, h, c, d], [S, c]); member i attends over slab slab[i].
+// A slab is one layer of the cache (or one layer of one sweep member's), read where it lies.
 //
 // Why a kernel: XLA runs the blocked attention as separate matmul / exp / matmul loops over [h, m, block]
 // tiles that go through memory, and scales poorly to two threads; torch's fused SDPA is faster on the same work.
@@ -553,19 +555,32 @@ void attention(const float* q, const KV* k, const KV* v, const bool* allowed, in
 
 template <ffi::DataType KV>
 ffi::Error CacheAttention(ffi::Buffer<ffi::F32> q, ffi::Buffer<KV> k, ffi::Buffer<KV> v,
-                          ffi::Buffer<ffi::PRED> allowed, ffi::ResultBuffer<ffi::F32> out,
-                          ffi::ResultBuffer<ffi::F32> totals, bool with_totals, int64_t threads) {
-  auto qd = q.dimensions(), kd = k.dimensions();
-  if (qd.size() != 3 || kd.size() != 3 || v.dimensions().size() != 3)
-    return ffi::Error::InvalidArgument("cache attention: q, k, v must be [h, m, d], [h, c, d], [h, c, d]");
-  const int64_t h = qd[0], m = qd[1], d = qd[2], c = kd[1];
-  if (kd[0] != h || kd[2] != d || allowed.element_count() != static_cast<size_t>(c))
-    return ffi::Error::InvalidArgument("cache attention: shapes of q, k, v and allowed disagree");
+                          ffi::Buffer<ffi::PRED> allowed, ffi::Buffer<ffi::S32> slab,
+                          ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> totals, bool with_totals,
+                          int64_t threads) {
+  auto qd = q.dimensions(), kd = k.dimensions(), ad = allowed.dimensions();
+  if (qd.size() != 4 || kd.size() != 4 || v.dimensions().size() != 4 || ad.size() != 2)
+    return ffi::Error::InvalidArgument(
+        "cache attention: q, k, v, allowed must be [M, h, m, d], [S, h, c, d], [S, h, c, d], [S, c]");
+  const int64_t members = qd[0], h = qd[1], m = qd[2], d = qd[3], slabs = kd[0], c = kd[2];
+  if (kd[1] != h || kd[3] != d || ad[0] != slabs || ad[1] != c ||
+      slab.element_count() != static_cast<size_t>(members))
+    return ffi::Error::InvalidArgument("cache attention: shapes of q, k, v, allowed and slab disagree");
+  const int32_t* which = slab.typed_data();
+  for (int64_t i = 0; i < members; ++i)
+    if (which[i] < 0 || which[i] >= slabs)
+      return ffi::Error::InvalidArgument("cache attention: a slab index is out of range");
   const int nthreads = threads > 0 ? static_cast<int>(threads) : default_threads();
-  float* tot = with_totals ? totals->typed_data() : nullptr;
+  // Members one after another, each on all threads: member i reads slab which[i] of the cache in place (a
+  // layer of the whole [L, h, c, d] buffer, or of one sweep member's), so no layer is copied out first.
   auto run = [&](auto dim) {
-    attention<decltype(dim)::value>(q.typed_data(), k.typed_data(), v.typed_data(), allowed.typed_data(), h, m,
-                                    c, with_totals, nthreads, out->typed_data(), tot);
+    for (int64_t i = 0; i < members; ++i) {
+      const int64_t s = which[i];
+      attention<decltype(dim)::value>(q.typed_data() + i * h * m * d, k.typed_data() + s * h * c * d,
+                                      v.typed_data() + s * h * c * d, allowed.typed_data() + s * c, h, m, c,
+                                      with_totals, nthreads, out->typed_data() + i * h * m * d,
+                                      with_totals ? totals->typed_data() + i * c : nullptr);
+    }
   };
   switch (d) {
     case 16: run(std::integral_constant<int, 16>{}); break;
@@ -578,15 +593,17 @@ ffi::Error CacheAttention(ffi::Buffer<ffi::F32> q, ffi::Buffer<KV> k, ffi::Buffe
 }
 
 ffi::Error CacheAttentionF32(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> v,
-                             ffi::Buffer<ffi::PRED> allowed, ffi::ResultBuffer<ffi::F32> out,
-                             ffi::ResultBuffer<ffi::F32> totals, bool with_totals, int64_t threads) {
-  return CacheAttention<ffi::F32>(q, k, v, allowed, out, totals, with_totals, threads);
+                             ffi::Buffer<ffi::PRED> allowed, ffi::Buffer<ffi::S32> slab,
+                             ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> totals,
+                             bool with_totals, int64_t threads) {
+  return CacheAttention<ffi::F32>(q, k, v, allowed, slab, out, totals, with_totals, threads);
 }
 
 ffi::Error CacheAttentionBf16(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::U16> k, ffi::Buffer<ffi::U16> v,
-                              ffi::Buffer<ffi::PRED> allowed, ffi::ResultBuffer<ffi::F32> out,
-                              ffi::ResultBuffer<ffi::F32> totals, bool with_totals, int64_t threads) {
-  return CacheAttention<ffi::U16>(q, k, v, allowed, out, totals, with_totals, threads);
+                              ffi::Buffer<ffi::PRED> allowed, ffi::Buffer<ffi::S32> slab,
+                              ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> totals,
+                              bool with_totals, int64_t threads) {
+  return CacheAttention<ffi::U16>(q, k, v, allowed, slab, out, totals, with_totals, threads);
 }
 
 }  // namespace
@@ -598,6 +615,7 @@ ffi::Error CacheAttentionBf16(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::U16> k, 
       .Arg<ffi::Buffer<KV>>()                        \
       .Arg<ffi::Buffer<KV>>()                        \
       .Arg<ffi::Buffer<ffi::PRED>>()                 \
+      .Arg<ffi::Buffer<ffi::S32>>()                  \
       .Ret<ffi::Buffer<ffi::F32>>()                  \
       .Ret<ffi::Buffer<ffi::F32>>()                  \
       .Attr<bool>("with_totals")                     \

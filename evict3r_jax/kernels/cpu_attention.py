@@ -26,7 +26,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 from evict3r_jax import hardware
 
@@ -114,28 +114,62 @@ def _threads() -> int:
         raise ValueError(f"EVICT3R_CPU_THREADS must be a whole number, got {value!r}") from None
 
 
-def _call(q, k, v, allowed, *, with_key_totals: bool):
-    """q in f32 (small: one frame); keys and values as they are if both are bf16, else in f32; the output in
-    q's dtype."""
-    c = k.shape[1]
+def _call(q, k, v, allowed, slab, *, with_key_totals: bool):
+    """The custom call: q [M, h, m, d] (f32: small, one frame per member), keys and values [S, h, c, d] as they are
+    if both are bf16, else in f32, allowed [S, c], slab [M] (the slab member i attends over); the output in q's
+    dtype, the totals [M, c]."""
+    members, c = q.shape[0], k.shape[2]
     out_types = (jax.ShapeDtypeStruct(q.shape, jnp.float32),
-                 jax.ShapeDtypeStruct((c if with_key_totals else 0,), jnp.float32))
+                 jax.ShapeDtypeStruct((members, c) if with_key_totals else (0,), jnp.float32))
     if k.dtype == v.dtype == jnp.bfloat16:  # as their bits: a cache's bitcast from its uint16 storage folds away
         target, k, v = TARGET_BF16, *(jax.lax.bitcast_convert_type(x, jnp.uint16) for x in (k, v))
+    elif k.dtype == v.dtype == jnp.uint16:  # a bf16 cache's storage, passed straight through
+        target = TARGET_BF16
     else:
         target, k, v = TARGET, k.astype(jnp.float32), v.astype(jnp.float32)
     out, totals = jax.ffi.ffi_call(target, out_types)(
-        q.astype(jnp.float32), k, v, allowed.astype(jnp.bool_), with_totals=with_key_totals, threads=_threads())
+        q.astype(jnp.float32), k, v, allowed.astype(jnp.bool_), slab.astype(jnp.int32), with_totals=with_key_totals,
+        threads=_threads())
     return out.astype(q.dtype), (totals if with_key_totals else None)
+
+
+def _fold_members(fn, axis_size: int, in_batched, q, k, v, allowed, slab):
+    """vmap rule: the sweep's members become more members of one call, and their caches more slabs.
+
+    A batched cache [B, S, h, c, d] is reshaped (no copy) to [B*S, h, c, d], and member i of sweep member b
+    reads slab b*S + slab[i]; so no member's layer is sliced out of the stacked cache (a copy of it per layer and
+    member cost a third of a four-budget sweep's overhead). Members run one after another, each skipping what
+    its own cache does not hold."""
+    q_b, k_b, v_b, a_b, s_b = in_batched
+    cache_batched = k_b or v_b or a_b
+    if cache_batched:  # in practice all three come from the state together; a shared one is broadcast
+        k, v, allowed = (x if b else jnp.broadcast_to(x, (axis_size, *x.shape))
+                         for x, b in ((k, k_b), (v, v_b), (allowed, a_b)))
+        slabs = k.shape[1]
+        k, v, allowed = (x.reshape(axis_size * slabs, *x.shape[2:]) for x in (k, v, allowed))
+    slab = slab if s_b else jnp.broadcast_to(slab, (axis_size, *slab.shape))
+    if cache_batched:
+        slab = slab + (jnp.arange(axis_size, dtype=slab.dtype) * slabs)[:, None]
+    q = q if q_b else jnp.broadcast_to(q, (axis_size, *q.shape))
+    members = q.shape[1]
+    out, totals = fn(q.reshape(axis_size * members, *q.shape[2:]), k, v, allowed, slab.reshape(-1))
+    out = out.reshape(axis_size, members, *out.shape[1:])
+    if totals is not None:
+        totals = totals.reshape(axis_size, members, *totals.shape[1:])
+    return (out, totals), jax.tree_util.tree_map(lambda _: True, (out, totals))
 
 
 @functools.cache
 def _kernel_fn(with_key_totals: bool):
-    from evict3r_jax.layers import map_over_members
-
     fn = jax.custom_batching.custom_vmap(functools.partial(_call, with_key_totals=with_key_totals))
-    fn.def_vmap(functools.partial(map_over_members, fn))  # a sweep: one call per member
+    fn.def_vmap(functools.partial(_fold_members, fn))
     return fn
+
+
+def _check(q, k, v):
+    if not fits(q, k, v):
+        raise ValueError(f"the CPU attention kernel cannot run head dimension {q.shape[-1]} in {q.dtype} "
+                         f"({unavailable_reason() or 'f32/bf16 and head dimension in ' + str(HEAD_DIMS) + ' only'})")
 
 
 def cache_attention(q: Float[Array, "h m d"], k: Float[Array, "h c d"], v: Float[Array, "h c d"],
@@ -143,10 +177,19 @@ def cache_attention(q: Float[Array, "h m d"], k: Float[Array, "h c d"], v: Float
     """(output [h, m, d], key totals [c] or None), as layers.blocked_attention; ``block`` is unused (the
     kernel gathers the allowed keys and works in its own chunks). Inference only: no derivative."""
     del block
-    if not fits(q, k, v):
-        raise ValueError(f"the CPU attention kernel cannot run head dimension {q.shape[-1]} in {q.dtype} "
-                         f"({unavailable_reason() or 'f32/bf16 and head dimension in ' + str(HEAD_DIMS) + ' only'})")
-    return _kernel_fn(with_key_totals)(q, k, v, allowed)
+    _check(q, k, v)
+    out, totals = _kernel_fn(with_key_totals)(q[None], k[None], v[None], allowed[None], jnp.zeros((1,), jnp.int32))
+    return out[0], (totals[0] if with_key_totals else None)
+
+
+def cache_attention_at(q: Float[Array, "h m d"], k: Float[Array, "L h c d"], v: Float[Array, "L h c d"],
+                       allowed: Bool[Array, "L c"], layer: Int[Array, ""], block: int, with_key_totals: bool):
+    """``cache_attention`` over layer ``layer`` of the whole cache, read in place (a layer sliced out of the cache
+    is a copy of it: at 14336 slots 40 ms a step). A bf16 cache may be passed as its uint16 storage."""
+    del block
+    _check(q, *(jax.ShapeDtypeStruct(x.shape, jnp.bfloat16 if x.dtype == jnp.uint16 else x.dtype) for x in (k, v)))
+    out, totals = _kernel_fn(with_key_totals)(q[None], k, v, allowed, jnp.asarray(layer, jnp.int32)[None])
+    return out[0], (totals[0] if with_key_totals else None)
 
 
 def attention(q: Float[Array, "... h m d"], k: Float[Array, "... h c d"],
@@ -155,6 +198,6 @@ def attention(q: Float[Array, "... h m d"], k: Float[Array, "... h c d"],
     are folded into the kernel's head axis. Use ``layers.attend``, which adds the derivative."""
     m, d = q.shape[-2:]
     c = k.shape[-2]
-    out, _ = _kernel_fn(False)(q.reshape(-1, m, d), k.reshape(-1, c, d), v.reshape(-1, c, d),
-                               jnp.ones((c,), jnp.bool_))
+    out, _ = _kernel_fn(False)(q.reshape(1, -1, m, d), k.reshape(1, -1, c, d), v.reshape(1, -1, c, d),
+                               jnp.ones((1, c), jnp.bool_), jnp.zeros((1,), jnp.int32))
     return out.reshape(q.shape)
