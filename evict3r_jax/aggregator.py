@@ -46,14 +46,24 @@ def token_positions(cfg: ModelConfig, height: int, width: int) -> Int[Array, "p 
     return jnp.asarray(np.concatenate([np.zeros((cfg.num_special_tokens, 2), np.int64), patches]), jnp.int32)
 
 
-def embed_frames(p: dict, cfg: ModelConfig, images: Float[Array, "n h w 3"],
-                 is_first_frame: Array) -> Float[Array, "n p d"]:
-    """Tokens [camera, registers, patches] of frames in [0, 1]; ``is_first_frame`` [n] picks special index 0."""
+def patch_tokens(p: dict, cfg: ModelConfig, images: Float[Array, "n h w 3"]) -> Float[Array, "n q d"]:
+    """The DINOv2 patch tokens of frames in [0, 1]: what depends on the image alone (a budget sweep computes them
+    once for all its members)."""
     x = (images - jnp.asarray(RESNET_MEAN, images.dtype)) / jnp.asarray(RESNET_STD, images.dtype)
-    patches = dinov2.embed_patches(p["patch_embed"], cfg, x)
+    return dinov2.embed_patches(p["patch_embed"], cfg, x)
+
+
+def with_special_tokens(p: dict, patches: Float[Array, "n q d"], is_first_frame: Array) -> Float[Array, "n p d"]:
+    """Tokens [camera, registers, patches]; ``is_first_frame`` [n] picks special index 0."""
     special = jnp.concatenate([p["camera_token"], p["register_token"]], axis=2)[0].astype(patches.dtype)
     special = jnp.where(is_first_frame[:, None, None], special[0][None], special[1][None])
     return jnp.concatenate([special, patches], axis=1)
+
+
+def embed_frames(p: dict, cfg: ModelConfig, images: Float[Array, "n h w 3"],
+                 is_first_frame: Array) -> Float[Array, "n p d"]:
+    """Tokens [camera, registers, patches] of frames in [0, 1]; ``is_first_frame`` [n] picks special index 0."""
+    return with_special_tokens(p, patch_tokens(p, cfg, images), is_first_frame)
 
 
 def frame_block(p: dict, cfg: ModelConfig, x: Float[Array, "b s p d"], pos: Int[Array, "p 2"]):

@@ -110,7 +110,8 @@ def apply_eviction(policy: eviction.Policy, state_kv: cache.KVCache, ev: evictio
 
 def step(params: dict, state: cache.StreamState, frame: Float[Array, "h w 3"], *, cfg: ModelConfig,
          policy: str = "none", camera_mode: str = "upstream", key_block: int = DEFAULT_KEY_BLOCK,
-         collect: tuple[int, ...] | None = None, attention: str = "auto") -> tuple[dict, cache.StreamState]:
+         collect: tuple[int, ...] | None = None, attention: str = "auto",
+         patches: Float[Array, "1 q d"] | None = None) -> tuple[dict, cache.StreamState]:
     """One frame through the aggregator (over the KV cache), the heads, then the eviction policy.
 
     Outputs: depth [h, w], depth_conf [h, w], world_points [h, w, 3], world_points_conf [h, w], pose_enc [9],
@@ -119,6 +120,8 @@ def step(params: dict, state: cache.StreamState, frame: Float[Array, "h w 3"], *
     camera cache's occupancy and dropped frame. With ``collect`` (layer indices, a superset of what the heads
     read), ``layers`` [len(collect), p, 2*embed] carries those aggregator outputs, for parity checks.
     ``attention`` picks the cache attention (``cache.cache_attention_fn``: the Pallas kernel on GPU/TPU).
+    ``patches``: the frame's ``aggregator.patch_tokens`` where the caller computed them already (a sweep does
+    once for all its members); else they are computed here.
     """
     pol = eviction.get_policy(policy)
     if state.eviction.cum.dtype != jnp.dtype(pol.cum_dtype):
@@ -127,7 +130,9 @@ def step(params: dict, state: cache.StreamState, frame: Float[Array, "h w 3"], *
     h, w, _ = frame.shape
     t = state.step
     p_agg = params["aggregator"]
-    tokens = aggregator.embed_frames(p_agg, cfg, frame[None].astype(state.kv.dtype), (t == 0)[None])
+    if patches is None:
+        patches = aggregator.patch_tokens(p_agg, cfg, frame[None].astype(state.kv.dtype))
+    tokens = aggregator.with_special_tokens(p_agg, patches.astype(state.kv.dtype), (t == 0)[None])
     n = tokens.shape[1]
     free_before = (~state.kv.valid).sum(-1)
     debug_layers = collect is not None

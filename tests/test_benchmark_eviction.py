@@ -109,12 +109,19 @@ def test_sweep_table_compares_one_program_with_each_budget_alone(capsys, tmp_pat
     assert be.main(["--preset", "tiny", "--height", str(H), "--width", str(W), "--frames", "4", "--p", "0.5,0.3",
                     "--sweep", "--no-pin", "--json", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "5. Budget sweep: P = 0.5, 0.3 in one vmapped program" in text
-    assert "| sweep (one program) |" in text and "sweep / the costliest budget alone:" in text
+    assert "5. Budget sweep: P = 0.5, 0.3 in one compiled program" in text
+    assert "| sweep, members layout | own |" in text and "| sweep, stacked layout |" in text
+    assert "members: sweep / the costliest budget alone:" in text and "stacked: sweep / the costliest" in text
     runs = [r for r in json.loads(out.read_text())["runs"] if r.get("table") == "sweep"]
-    singles, sweep = [r for r in runs if not r["sweep"]], [r for r in runs if r["sweep"]]
-    assert len(singles) == 2 and len(sweep) == 1
-    assert [b["value"] for b in sweep[0]["sweep"]] == [0.5, 0.3]
-    assert sweep[0]["capacity"] == max(r["capacity"] for r in singles)   # every member at the largest plan
+    singles, sweeps = [r for r in runs if not r["sweep"]], {r["sweep_layout"]: r for r in runs if r["sweep"]}
+    assert len(singles) == 2 and set(sweeps) == {"members", "stacked"}
+    for sweep in sweeps.values():
+        assert [b["value"] for b in sweep["sweep"]] == [0.5, 0.3]
+    largest = max(r["capacity"] for r in singles)
+    assert sweeps["stacked"]["capacity"] == largest   # every member at the largest plan
+    # the members layout allocates each budget's own plan: the sum of the singles' caches
+    assert (sweeps["members"]["alloc_bytes"]["kv_keys_values"]
+            == sum(r["alloc_bytes"]["kv_keys_values"] for r in singles)
+            < sweeps["stacked"]["alloc_bytes"]["kv_keys_values"])
     for r in runs:
         assert len(r["ms"]) == 4 and all(ms > 0 for ms in r["ms"]) and not any(r["overflow"])

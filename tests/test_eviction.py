@@ -164,14 +164,20 @@ def test_static_capacity_clipping_is_reported():
 
 
 # ------------------------------------------------------------------------------------------- sweeps
-def test_vmap_over_budgets_equals_a_loop_and_compiles_once_over_20_frames():
+@pytest.mark.parametrize("layout", ["stacked", "members"])
+def test_sweep_over_budgets_equals_a_loop_and_compiles_once_over_20_frames(layout):
+    """Both layouts (vmapped at the largest capacity; members at their own) keep what each budget alone keeps."""
     cfg, params = tiny()
     budgets = [Budget.tokens(b * N) for b in (2, 3, 5, 8)]
-    states = sweep.init_sweep(cfg, HW, "evict3r", budgets)
+    states = sweep.init_sweep(cfg, HW, "evict3r", budgets, layout=layout)
+    assert sweep.is_members(states) == (layout == "members") and sweep.size(states) == len(budgets)
+    own = [int(stream.init_state(cfg, HW, policy="evict3r", budget=b).kv.valid.shape[-1]) for b in budgets]
+    assert sweep.capacities(states) == (own if layout == "members" else [max(own)] * len(budgets))
     step_all = sweep.make_sweep_step(cfg, "evict3r")
     x = frames(20)
     loop_steps = stream.make_step(cfg, policy="evict3r")
-    loop_states = [sweep.unstack(states, i) for i in range(len(budgets))]
+    # copies: the sweep's states are donated to its step
+    loop_states = [jax.tree_util.tree_map(jnp.copy, sweep.unstack(states, i)) for i in range(len(budgets))]
     for t, f in enumerate(x):
         outs, states = step_all(params, states, jnp.asarray(f))
         if t < 8:  # the loop is the slow reference; compare its first 8 frames
@@ -188,7 +194,9 @@ def test_every_policy_in_one_program():
     cfg, params = tiny()
     policies = ["none", "evict3r", "uniform", "h2o", "random", "window"]
     budgets = [Budget.tokens(2 * N), Budget.tokens(3 * N)]
-    states = {p: sweep.init_sweep(cfg, HW, p, budgets) for p in policies}
+    # the layouts side by side in one program
+    states = {p: sweep.init_sweep(cfg, HW, p, budgets, layout="stacked" if i % 2 else "members")
+              for i, p in enumerate(policies)}
     step_all = sweep.make_multi_policy_step(cfg, policies)
     for f in frames(5):
         outs, states = step_all(params, states, jnp.asarray(f))
@@ -196,6 +204,17 @@ def test_every_policy_in_one_program():
     for p in policies[1:]:
         assert (np.asarray(outs[p]["stats"]["valid_tokens"]) <= np.array([[2 * N], [3 * N]])).all(), p
 
+
+
+def test_sweep_layout_errors():
+    cfg, _ = tiny()
+    members = sweep.init_sweep(cfg, HW, "evict3r", [Budget.tokens(2 * N)], layout="members")
+    with pytest.raises(ValueError, match="stacked layout"):
+        sweep.shard_sweep(members, sweep.sweep_mesh())
+    with pytest.raises(ValueError, match="sweep layout must be one of"):
+        sweep.init_sweep(cfg, HW, "evict3r", [Budget.tokens(2 * N)], layout="side-by-side")
+    with pytest.raises(ValueError, match="at least one budget"):
+        sweep.init_sweep(cfg, HW, "evict3r", [])
 
 def test_window_policy_keeps_anchor_and_latest_frames():
     cfg, params = tiny()
@@ -240,7 +259,7 @@ from evict3r_jax.budgets import Budget
 import sys; sys.path.insert(0, 'tests')
 from lively import lively_params
 cfg = config.tiny(); params = lively_params(cfg, seed=11); N = 17
-states = sweep.init_sweep(cfg, (42, 56), "evict3r", [Budget.tokens(b * N) for b in (2, 3, 4, 5)])
+states = sweep.init_sweep(cfg, (42, 56), "evict3r", [Budget.tokens(b * N) for b in (2, 3, 4, 5)], layout="stacked")
 mesh = sweep.sweep_mesh()
 sharded = sweep.shard_sweep(states, mesh)
 step_all = sweep.make_sweep_step(cfg, "evict3r")

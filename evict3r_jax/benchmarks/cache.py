@@ -18,8 +18,9 @@ Tables (every figure measured in this one run; ratios are against rows of the sa
      ``none`` against ``inference(frames, eviction=False)``.
   4. With ``--exact-scores off``: ``window`` (no statistic: the blocked attention skips its second, log-sum-exp
      pass) against ``evict3r`` at the same budgets and capacities: the cost of the exact statistic.
-  5. With ``--sweep``: the ``--p`` budgets as one vmapped program (``sweep.make_sweep_step``, policy ``evict3r``,
-     every member at the largest budget's capacity) against each budget streamed alone, at the largest
+  5. With ``--sweep``: the ``--p`` budgets as one compiled program (``sweep.make_sweep_step``, policy ``evict3r``),
+     in both of ``sweep.py``'s layouts (members: each at its own capacity; stacked: vmapped, every member at the
+     largest budget's capacity), against each budget streamed alone, at the largest
      ``--ev-frames`` (or ``--frames``); with ``--ev-src`` the official code's runs of table 3 beside them.
 
 Every configuration runs in a fresh subprocess (so its peak RSS is its own), one at a time, all pinned to the same
@@ -197,22 +198,28 @@ def child_jax(spec: dict) -> dict:
     dtype = jnp.dtype(spec.get("dtype", "float32"))
     params = load_params(spec["params"], cfg)
     params = jax.device_put(params if dtype == jnp.float32 else model.cast_params(params, dtype))
-    members = spec.get("sweep")  # budget specs: one vmapped program stepping every budget (sweep.make_sweep_step)
+    members = spec.get("sweep")  # budget specs: one program stepping every budget (sweep.make_sweep_step)
     if members:
         from evict3r_jax import sweep
 
         state = sweep.init_sweep(cfg, (h, w), spec["policy"], [budgets.Budget(**b) for b in members],
-                                 temp=spec["temp"], headroom=spec["headroom"], dtype=dtype)
+                                 temp=spec["temp"], headroom=spec["headroom"], dtype=dtype,
+                                 layout=spec.get("sweep_layout", "auto"))
         step_fn = sweep.make_sweep_step(cfg, spec["policy"])
+        parts = [cache.cache_bytes(sweep.unstack(state, i)) for i in range(sweep.size(state))]
+        alloc = {k: sum(part[k] for part in parts) for k in parts[0]}
+        capacity = max(sweep.capacities(state))
+        one = sweep.unstack(state, 0)
     else:
         budget = None if spec["budget"] is None else budgets.Budget(**spec["budget"])
         state = stream.init_state(cfg, (h, w), spec.get("capacity_frames"), policy=spec["policy"], budget=budget,
                                   temp=spec["temp"], headroom=spec["headroom"], dtype=dtype)
         step_fn = stream.make_step(cfg, policy=spec["policy"])
-    alloc = cache.cache_bytes(state)
-    capacity = int(state.kv.valid.shape[-1])
-    bps = budgets.bytes_per_slot(cfg, state.kv.dtype, state.eviction.cum.dtype)
-    kv_bytes_per_token = 2 * cfg.num_heads * cfg.head_dim * jnp.dtype(state.kv.dtype).itemsize
+        alloc = cache.cache_bytes(state)
+        capacity = int(state.kv.valid.shape[-1])
+        one = state
+    bps = budgets.bytes_per_slot(cfg, one.kv.dtype, one.eviction.cum.dtype)
+    kv_bytes_per_token = 2 * cfg.num_heads * cfg.head_dim * jnp.dtype(one.kv.dtype).itemsize
     frame0 = jax.device_put(make_frame(0, h, w, spec["seed"]))
     t0 = time.perf_counter()
     lowered = step_fn.lower(params, state, frame0)
@@ -245,6 +252,7 @@ def child_jax(spec: dict) -> dict:
         rec["rss"].append(current_rss_mb())
         rec["peak_rss"].append(peak_rss_mb())
     return dict(kind="jax", policy=spec["policy"], budget=spec.get("budget"), sweep=members, frames=spec["frames"],
+                sweep_layout=(sweep.resolve_layout(spec.get("sweep_layout", "auto")) if members else None),
                 capacity=capacity,
                 tokens_per_frame=cfg.tokens_per_frame(h, w), depth=cfg.depth, bytes_per_slot=int(bps),
                 kv_bytes_per_token=int(kv_bytes_per_token), alloc_bytes={k: int(v) for k, v in alloc.items()},
@@ -411,7 +419,7 @@ def run_all(args, log=print) -> dict:
                                         weights_seed=args.seed, threads=args.threads),
                                    workdir, f"official comparison, torch {label}, {f} frames", log)
                     runs["official"][(f, p)] = (jx, th)
-        if args.sweep:  # table 5: one vmapped program over the --p budgets against each budget's own stream
+        if args.sweep:  # table 5: one program over the --p budgets against each budget's own stream
             f = max(args.ev_frames or frames)
             members = [_budget_spec(p, f) for p in args.p]
             runs["sweep"] = dict(
@@ -419,9 +427,10 @@ def run_all(args, log=print) -> dict:
                 singles={p: run_child(dict(base, policy="evict3r", budget=b, frames=f), workdir,
                                       f"sweep comparison, evict3r P={p} alone, {f} frames", log)
                          for p, b in zip(args.p, members)},
-                sweep=run_child(dict(base, policy="evict3r", sweep=members, frames=f), workdir,
-                                f"sweep comparison, evict3r P={','.join(map(str, args.p))} in one program, {f} frames",
-                                log))
+                **{layout: run_child(dict(base, policy="evict3r", sweep=members, sweep_layout=layout, frames=f),
+                                     workdir, f"sweep comparison, evict3r P={','.join(map(str, args.p))} in one "
+                                              f"program ({layout} layout), {f} frames", log)
+                   for layout in SWEEP_LAYOUTS})
         result["runs"] = runs
         result["total_s"] = time.perf_counter() - t_all
         result["loadavg"] = dict(start=load_start, end=os.getloadavg() if load_start else None)
@@ -619,12 +628,17 @@ def format_report(r: dict) -> str:
     return "\n".join(lines)
 
 
+SWEEP_LAYOUTS = ("members", "stacked")  # table 5 runs both (sweep.py)
+
+
 def _sweep_table(sw: dict, official: dict) -> list[str]:
-    """Table 5: the sweep program against each budget's own stream (and the official code's runs, if any)."""
-    f, singles, one = sw["frames"], sw["singles"], sw["sweep"]
-    lines = [f"5. Budget sweep: P = {', '.join(f'{p:g}' for p in singles)} in one vmapped program (policy evict3r, "
-             f"capacity of the largest plan for every member) against each budget streamed alone, {f} frames, "
-             "mean ms per frame over frames 1..; each in its own process."]
+    """Table 5: the sweep program, in both layouts, against each budget's own stream (and the official code's
+    runs, if any)."""
+    f, singles = sw["frames"], sw["singles"]
+    lines = [f"5. Budget sweep: P = {', '.join(f'{p:g}' for p in singles)} in one compiled program (policy "
+             f"evict3r), in the members layout (each member its own plan's capacity, stepped one after another) and "
+             f"the stacked layout (jax.vmap; every member at the largest plan's capacity), against each budget "
+             f"streamed alone, {f} frames, mean ms per frame over frames 1..; each in its own process."]
     rows = []
     ths = [official.get((f, p), (None, None))[1] for p in singles]  # the official code's run per budget, if any
     for (p, run), th in zip(singles.items(), ths):
@@ -636,16 +650,21 @@ def _sweep_table(sw: dict, official: dict) -> list[str]:
     sum_th = sum(mean_after_first(t["ms"]) for t in ths) if all(ths) else None
     rows.append(["sum of the budgets alone", "-", f"{sum_ms:.0f}", f"{sum_cpu:.0f}", "-",
                  f"{sum_th:.0f}" if sum_th else "-"])
-    ms, cpu = mean_after_first(one["ms"]), mean_after_first(one["cpu_ms"])
-    rows.append(["sweep (one program)", str(one["capacity"]), f"{ms:.0f}", f"{cpu:.0f}", f"{one['peak_rss'][-1]:.0f}",
-                 "-"])
+    layouts = [layout for layout in SWEEP_LAYOUTS if layout in sw]
+    for layout in layouts:
+        one = sw[layout]
+        capacity = "own" if layout == "members" else str(one["capacity"])
+        rows.append([f"sweep, {layout} layout", capacity, f"{mean_after_first(one['ms']):.0f}",
+                     f"{mean_after_first(one['cpu_ms']):.0f}", f"{one['peak_rss'][-1]:.0f}", "-"])
     lines += _table(["run", "capacity slots/layer", "ms/frame", "CPU ms/frame", "peak RSS MiB",
                      "official code ms/frame (table 3)"], rows)
     largest = max(singles.values(), key=lambda r: mean_after_first(r["cpu_ms"]))
-    lines.append(f"  sweep / the costliest budget alone: {ms / mean_after_first(largest['ms']):.2f} by wall, "
-                 f"{cpu / mean_after_first(largest['cpu_ms']):.2f} by CPU; sweep / sum of the budgets alone: "
-                 f"{ms / sum_ms:.2f} by wall, {cpu / sum_cpu:.2f} by CPU"
-                 + (f"; the official code's runs summed / sweep: {sum_th / ms:.2f} by wall" if sum_th else ""))
+    for layout in layouts:
+        ms, cpu = mean_after_first(sw[layout]["ms"]), mean_after_first(sw[layout]["cpu_ms"])
+        lines.append(f"  {layout}: sweep / the costliest budget alone: {ms / mean_after_first(largest['ms']):.2f} by "
+                     f"wall, {cpu / mean_after_first(largest['cpu_ms']):.2f} by CPU; sweep / sum of the budgets "
+                     f"alone: {ms / sum_ms:.2f} by wall, {cpu / sum_cpu:.2f} by CPU"
+                     + (f"; the official code's runs summed / sweep: {sum_th / ms:.2f} by wall" if sum_th else ""))
     return lines
 
 
@@ -664,7 +683,7 @@ def _jsonable(r: dict) -> dict:
         flat += [dict(jx, table="official"), dict(th, table="official")]
     if "sweep" in runs:
         flat += [dict(v, table="sweep") for v in runs["sweep"]["singles"].values()]
-        flat.append(dict(runs["sweep"]["sweep"], table="sweep"))
+        flat += [dict(runs["sweep"][layout], table="sweep") for layout in SWEEP_LAYOUTS if layout in runs["sweep"]]
     return dict(r, runs=flat)
 
 
@@ -691,7 +710,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ev-frames", type=_int_list, default=None, help="frame counts for table 3 (--frames)")
     ap.add_argument("--ev-only", action="store_true", help="with --ev-src: table 3 only")
     ap.add_argument("--sweep", action="store_true",
-                    help="table 5: the --p budgets in one vmapped program (sweep.make_sweep_step, policy evict3r) "
+                    help="table 5: the --p budgets in one program (sweep.make_sweep_step, policy evict3r; both "
+                         "layouts) "
                          "against each budget alone, at the largest --ev-frames (or --frames); with --ev-src also "
                          "against the official code's runs of table 3")
     ap.add_argument("--separate-runs", action="store_true", help="a process per (budget, frames), not per budget")

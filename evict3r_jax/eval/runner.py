@@ -21,7 +21,8 @@ pose           sintel, tum       every frame, long side 518, *centre-cropped*   
 
 For every sequence the runner streams the frames once with the full cache (policy ``"none"``, capacity = the
 sequence length T) and once through ONE batched sweep of every budget of the policy (``sweep.init_sweep`` +
-``sweep.make_sweep_step``: one compiled vmapped step, a leading budget axis). A budget is a fraction P of the
+``sweep.make_sweep_step``: one compiled step, a leading budget axis in its outputs; on the CPU its members
+are stepped one after another at their own capacities, elsewhere vmapped at the largest, see ``sweep.py``). A budget is a fraction P of the
 sequence's full cache (the paper's semantics, ``Budget.fraction(P, T)`` with this sequence's T), a token budget
 ("2000tok", per layer on average) or a byte budget ("512MB", the whole KV cache). The camera-trunk cache holds
 all T frames in every run (upstream never evicts it). Per-sequence metrics are averaged per dataset as upstream
@@ -502,23 +503,26 @@ def _run_budgets(accumulators: dict, group: Group, sequence: LoadedSequence, ima
     states = sweep.init_sweep(cfg, image_hw, policy, [item.budget for item in resolved],
                               temps=[temp] * len(resolved), horizon_frames=horizon,
                               camera_capacity_frames=camera_frames)
-    sweep_parts = _abstract_bytes(jax.eval_shape(lambda s: sweep.unstack(s, 0), states))
-    capacity = int(states.kv.valid.shape[-1])
-    slot_bytes = bytes_per_slot(cfg, states.kv.dtype, states.eviction.cum.dtype)
+    # What the sweep allocates for each member: its own plan (members layout) or the largest plan (stacked).
+    member_parts = [_abstract_bytes(jax.eval_shape(lambda s: sweep.unstack(s, i), states))
+                    for i in range(sweep.size(states))]
+    member_capacity = sweep.capacities(states)
+    first = sweep.unstack(states, 0)
+    slot_bytes = bytes_per_slot(cfg, first.kv.dtype, first.eviction.cum.dtype)
     run = _budget_axis_first(
         _stream(_step_function(cfg, policy, camera_mode, True), params, states, images, output_key))
     rss = peak_rss_mib()
     for index, item in enumerate(resolved):
         acc = accumulators[f"{policy}@{item.spec.label}"]
         acc.kv_alloc_bytes = max(acc.kv_alloc_bytes, _kv_bytes(_abstract_bytes(item.abstract_state)))
-        acc.kv_alloc_sweep_bytes = max(acc.kv_alloc_sweep_bytes, _kv_bytes(sweep_parts))
-        acc.camera_cache_bytes = max(acc.camera_cache_bytes, sweep_parts["camera_cache"])
+        acc.kv_alloc_sweep_bytes = max(acc.kv_alloc_sweep_bytes, _kv_bytes(member_parts[index]))
+        acc.camera_cache_bytes = max(acc.camera_cache_bytes, member_parts[index]["camera_cache"])
         if timing == "sweep":
             acc.frame_ms += run.frame_ms
         acc.peak_rss_mib = rss
         budget = item.budget
         extra = {"budget": {"kind": budget.kind, "value": budget.value, "horizon_frames": budget.horizon_frames},
-                 "clamped": item.clamped, "capacity_tokens": capacity,
+                 "clamped": item.clamped, "capacity_tokens": member_capacity[index],
                  "own_capacity_tokens": int(item.abstract_state.kv.valid.shape[-1])}
         acc.add(group, sequence, run.prediction[index], run.valid_before[index], run.evicted[index], slot_bytes,
                 extra)

@@ -201,13 +201,13 @@ def markdown(results: dict) -> str:
     lines += ["## Per dataset", "", _markdown_table(detail_headers, detail_rows), ""]
     timing_note = (
         "each budget streamed on its own (its own cache plan)" if results["timing"] == "separate" else
-        "budget rows: one batched (vmapped) step for all budgets together, over the sweep's shared capacity")
+        "budget rows: one compiled step for all budgets together (sweep.make_sweep_step)")
     lines += [
         "Notes:",
         f"- ms/frame: wall time per streamed frame until its outputs are ready, the first (compiling) step of every "
         f"stream excluded; {timing_note}.",
-        "- KV alloc: bytes the method's own cache plan allocates (\"sweep\": the shared capacity of the batched "
-        "run); KV used: the most slots held at once (incoming frame included) x bytes per slot; max over sequences.",
+        "- KV alloc: bytes the method's own cache plan allocates (\"sweep\": what the sweep allocates for it: the "
+        "same in the members layout, the largest budget's capacity in the stacked one); KV used: the most slots held at once (incoming frame included) x bytes per slot; max over sequences.",
         "- skipped: sequences whose trajectory cannot be Sim(3)-aligned (DegenerateAlignmentError), skipped as "
         "upstream does; averages are over the rest.",
         "- a fractional budget below frame 0's tokens (which are never evicted) is raised to exactly frame 0; "

@@ -6,7 +6,7 @@ generated sequences.
 
 Every sequence (held-out seeds, the whole camera path over ``frames`` frames) is streamed once with the full
 cache (policy ``none``) and, per policy, once through one batched sweep of every budget P (``sweep.init_sweep`` +
-``sweep.make_sweep_step``: one compiled, vmapped step; ``Budget.fraction(P, T)`` with the sequence's T, as the
+``sweep.make_sweep_step``: one compiled step; ``Budget.fraction(P, T)`` with the sequence's T, as the
 eval runner does). Per method: depth Abs Rel and delta < 1.25 (one L1 scale per sequence), ATE (Sim(3)) as a
 percentage of the path length, Acc / Comp of the world points (upstream's median shift-scale normalisation and
 rigid ICP, every fourth pixel per axis, no central crop: the frames are small), agreement with the full cache
@@ -94,7 +94,7 @@ def run_claim(params, cfg, *, n_sequences: int = 8, n_frames: int = 64, size=(11
             states = sweep.init_sweep(cfg, hw, policy, [budgets.Budget.fraction(p, n_frames) for p in fractions],
                                       temps=[temp] * len(fractions), horizon_frames=n_frames,
                                       camera_capacity_frames=n_frames)
-            slot_bytes = budgets.bytes_per_slot(cfg, states.kv.dtype, get_policy(policy).cum_dtype)
+            slot_bytes = budgets.bytes_per_slot(cfg, sweep.unstack(states, 0).kv.dtype, get_policy(policy).cum_dtype)
             swept = _stream(sweep_steps[policy], params, states, images)
             for b, p in enumerate(fractions):
                 run = {k: v[:, b] for k, v in swept.items()}
