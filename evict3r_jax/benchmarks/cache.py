@@ -387,7 +387,7 @@ def run_all(args, log=print) -> dict:
         base = dict(preset=args.preset, height=h, width=w, seed=args.seed + 1, params=params_path, temp=args.temp,
                     headroom=args.headroom, dtype=args.dtype)
         runs: dict = {"none": {}, "evict3r": {}, "window": {}, "official": {}}
-        if not args.ev_only:
+        if not (args.ev_only or args.sweep_only):
             for f in frames:
                 runs["none"][f] = run_child(dict(base, policy="none", budget=None, capacity_frames=f, frames=f),
                                             workdir, f"none, {f} frames", log)
@@ -406,7 +406,7 @@ def run_all(args, log=print) -> dict:
                         one = run_child(dict(spec, frames=max(frames)), workdir,
                                         f"{pol} P={p}, {max(frames)} frames", log)
                         runs[pol][p] = {f: one for f in frames}
-        if args.ev_src:
+        if args.ev_src and not args.sweep_only:
             for f in sorted(set(args.ev_frames or frames)):
                 for p in [None] + list(args.p):
                     label = "none" if p is None else f"P={p}"
@@ -714,6 +714,7 @@ def main(argv: list[str] | None = None) -> int:
                          "layouts) "
                          "against each budget alone, at the largest --ev-frames (or --frames); with --ev-src also "
                          "against the official code's runs of table 3")
+    ap.add_argument("--sweep-only", action="store_true", help="table 5 only (implies --sweep)")
     ap.add_argument("--separate-runs", action="store_true", help="a process per (budget, frames), not per budget")
     ap.add_argument("--threads", type=int, default=2, help="CPUs to pin to and torch intra-op threads (2)")
     ap.add_argument("--no-pin", action="store_true", help="do not restrict the processes to --threads CPUs")
@@ -736,6 +737,7 @@ def main(argv: list[str] | None = None) -> int:
         args.frames, args.p = [8, 16, 32, 64], [0.5, 0.3, 0.1]
     if args.ev_only and not args.ev_src:
         ap.error("--ev-only needs --ev-src")
+    args.sweep = args.sweep or args.sweep_only
     if not args.no_pin and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[: args.threads])  # children inherit it
     os.environ.setdefault("EVICT3R_CPU_THREADS", str(args.threads))  # and the CPU attention kernel's threads
