@@ -206,6 +206,24 @@ def test_every_policy_in_one_program():
 
 
 
+
+@pytest.mark.parametrize("layout", ["stacked", "members"])
+def test_sweep_of_independent_streams_equals_each_stream_alone(layout):
+    """independent_frames: member i steps its own frame [K, h, w, 3] (no shared patch embedding)."""
+    cfg, params = tiny()
+    budgets = [Budget.tokens(2 * N), Budget.tokens(3 * N)]
+    states = sweep.init_sweep(cfg, HW, "evict3r", budgets, layout=layout)
+    alone = [jax.tree_util.tree_map(jnp.copy, sweep.unstack(states, i)) for i in range(2)]
+    step_all = sweep.make_sweep_step(cfg, "evict3r", independent_frames=True)
+    step_one = stream.make_step(cfg, policy="evict3r")
+    streams = [frames(4, seed=1), frames(4, seed=2)]
+    for t in range(4):
+        outs, states = step_all(params, states, jnp.stack([jnp.asarray(s[t]) for s in streams]))
+        for i in range(2):
+            o, alone[i] = step_one(params, alone[i], jnp.asarray(streams[i][t]))
+            assert rel_err(o["depth"], outs["depth"][i]) < 1e-5
+            assert retained(alone[i]) == retained(sweep.unstack(states, i))
+
 def test_sweep_layout_errors():
     cfg, _ = tiny()
     members = sweep.init_sweep(cfg, HW, "evict3r", [Budget.tokens(2 * N)], layout="members")
