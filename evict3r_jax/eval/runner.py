@@ -22,9 +22,9 @@ pose           sintel, tum       every frame, long side 518, *centre-cropped*   
 For every sequence the runner streams the frames once with the full cache (policy ``"none"``, capacity = the
 sequence length T) and once through ONE batched sweep of every budget of the policy (``sweep.init_sweep`` +
 ``sweep.make_sweep_step``: one compiled step, a leading budget axis in its outputs; on the CPU its members
-are stepped one after another at their own capacities, elsewhere vmapped at the largest, see ``sweep.py``). A budget is a fraction P of the
-sequence's full cache (the paper's semantics, ``Budget.fraction(P, T)`` with this sequence's T), a token budget
-("2000tok", per layer on average) or a byte budget ("512MB", the whole KV cache). The camera-trunk cache holds
+are stepped one after another at their own capacities, elsewhere vmapped at the largest, see ``sweep.py``). A
+budget is a fraction P of the sequence's full cache (the paper's semantics, ``Budget.fraction(P, T)`` with this
+sequence's T), a token budget ("2000tok", per layer on average) or a byte budget ("512MB", the whole KV cache). The camera-trunk cache holds
 all T frames in every run (upstream never evicts it). Per-sequence metrics are averaged per dataset as upstream
 does: pixel-weighted for video depth, unweighted means for reconstruction and pose. Pose sequences whose
 trajectory cannot be aligned (``pose_metrics.DegenerateAlignmentError``) are skipped, per method, and counted.

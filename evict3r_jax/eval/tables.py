@@ -207,7 +207,8 @@ def markdown(results: dict) -> str:
         f"- ms/frame: wall time per streamed frame until its outputs are ready, the first (compiling) step of every "
         f"stream excluded; {timing_note}.",
         "- KV alloc: bytes the method's own cache plan allocates (\"sweep\": what the sweep allocates for it: the "
-        "same in the members layout, the largest budget's capacity in the stacked one); KV used: the most slots held at once (incoming frame included) x bytes per slot; max over sequences.",
+        "same in the members layout, the largest budget's capacity in the stacked one); KV used: the most slots "
+        "held at once (incoming frame included) x bytes per slot; max over sequences.",
         "- skipped: sequences whose trajectory cannot be Sim(3)-aligned (DegenerateAlignmentError), skipped as "
         "upstream does; averages are over the rest.",
         "- a fractional budget below frame 0's tokens (which are never evicted) is raised to exactly frame 0; "
