@@ -16,7 +16,7 @@ A sweep's states come in one of two layouts, chosen by ``init_sweep`` and recogn
   core), and vmap only adds work there: the smaller budgets carry the largest one's capacity (P=0.1 at 14336
   slots cost 1.15x its own 4096), the cache's layers are copied out per member, and the vmapped DPT convolutions
   ran 1.5x slower than four unbatched ones. The price is compile time: one traced step per member (mid preset,
-  four budgets: 12 s against 5 s for one stream).
+  four budgets: 9.7 s against 5.3 s for one stream).
 
 ``"auto"`` (the default) is members on the CPU and stacked elsewhere. In both layouts the frame's patch embedding
 (DINOv2), which depends on the image alone, is computed once for every member.
