@@ -125,3 +125,11 @@ def test_sweep_table_compares_one_program_with_each_budget_alone(capsys, tmp_pat
             < sweeps["stacked"]["alloc_bytes"]["kv_keys_values"])
     for r in runs:
         assert len(r["ms"]) == 4 and all(ms > 0 for ms in r["ms"]) and not any(r["overflow"])
+
+
+def test_sweep_only_refuses_a_budget_below_frame_0_before_running_anything(tmp_path):
+    """--sweep-only (table 5 alone): a P whose budget is below frame 0's tokens is a clear error, not a child's
+    traceback."""
+    with pytest.raises(SystemExit, match="below the .* hard-protected tokens of frame 0; raise P or --frames"):
+        be.main(["--preset", "tiny", "--height", str(H), "--width", str(W), "--frames", "3", "--p", "0.5,0.3",
+                 "--sweep-only", "--no-pin", "--workdir", str(tmp_path)])

@@ -387,6 +387,13 @@ def run_all(args, log=print) -> dict:
         base = dict(preset=args.preset, height=h, width=w, seed=args.seed + 1, params=params_path, temp=args.temp,
                     headroom=args.headroom, dtype=args.dtype)
         runs: dict = {"none": {}, "evict3r": {}, "window": {}, "official": {}}
+
+        def require_frame0(p, of_frames, knob):  # a clear error before any child runs, not a child's traceback
+            plan = budgets.plan_cache(cfg, (h, w), budgets.Budget.fraction(p, of_frames), headroom=args.headroom)
+            if plan.budget_per_layer < n:
+                raise SystemExit(f"P={p} of {of_frames} frames is {plan.budget_per_layer:.0f} tokens per layer, "
+                                 f"below the {n} hard-protected tokens of frame 0; raise P or {knob}")
+
         if not (args.ev_only or args.sweep_only):
             for f in frames:
                 runs["none"][f] = run_child(dict(base, policy="none", budget=None, capacity_frames=f, frames=f),
@@ -394,10 +401,8 @@ def run_all(args, log=print) -> dict:
             policies = ["evict3r"] + (["window"] if args.exact_scores == "off" else [])
             for pol in policies:
                 for p in args.p:
-                    plan = budgets.plan_cache(cfg, (h, w), budgets.Budget.fraction(p, horizon), headroom=args.headroom)
-                    if pol == "evict3r" and plan.budget_per_layer < n:
-                        raise SystemExit(f"P={p} of {horizon} frames is {plan.budget_per_layer:.0f} tokens per layer, "
-                                         f"below the {n} hard-protected tokens of frame 0; raise P or --horizon")
+                    if pol == "evict3r":
+                        require_frame0(p, horizon, "--horizon")
                     spec = dict(base, policy=pol, budget=_budget_spec(p, horizon))
                     if args.separate_runs:
                         runs[pol][p] = {f: run_child(dict(spec, frames=f), workdir, f"{pol} P={p}, {f} frames", log)
@@ -421,6 +426,8 @@ def run_all(args, log=print) -> dict:
                     runs["official"][(f, p)] = (jx, th)
         if args.sweep:  # table 5: one program over the --p budgets against each budget's own stream
             f = max(args.ev_frames or frames)
+            for p in args.p:
+                require_frame0(p, f, "--frames")
             members = [_budget_spec(p, f) for p in args.p]
             runs["sweep"] = dict(
                 frames=f,
