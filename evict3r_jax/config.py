@@ -224,8 +224,17 @@ def small_track() -> ModelConfig:
         num_heads=4, num_virtual_tracks=16))
 
 
+def small_dino() -> ModelConfig:
+    """``small`` with a one-block DINOv2 patch embed instead of the plain conv. The conv gives the aggregator's
+    tokens no position of their own (RoPE steers where attention looks, but moves no position into the values),
+    so comparing two frames' views (their relative pose) is hard for a 4-layer model; the DINOv2 encoder adds an
+    absolute position embedding, as the real model's has (see README, Training)."""
+    return small().replace(patch_embed="dinov2", dino=DinoConfig(embed_dim=64, depth=1, num_heads=4, img_size=112))
+
+
 PRESETS["small"] = small
 PRESETS["small_track"] = small_track
+PRESETS["small_dino"] = small_dino
 
 
 def preset(name: str) -> ModelConfig:

@@ -208,3 +208,68 @@ def test_claim_replots_a_finished_run_without_measuring(tmp_path, capsys):
     assert not (tmp_path / "again" / "claim.json").exists()
     with pytest.raises(SystemExit):
         claim.main([])                              # neither --out nor --from
+
+
+def test_clip_spans_are_drawn_in_their_range_by_the_clip_seed():
+    spans = [data.clip_span(seed, (0.05, 0.5)) for seed in range(200)]
+    assert min(spans) >= 0.05 and max(spans) <= 0.5 and np.median(spans) < 0.275  # log-uniform: below the middle
+    assert spans == [data.clip_span(seed, (0.05, 0.5)) for seed in range(200)]
+    assert data.clip_span(3, None) is None
+    short = data.training_batch(0, 0, 1, 4, (56, 42), span=(0.02, 0.02))
+    long = data.training_batch(0, 0, 1, 4, (56, 42), span=(0.9, 0.9))
+    moved = [np.linalg.norm(np.diff(b["pose_enc"][0, :, :7], axis=0), axis=-1).sum() for b in (short, long)]
+    assert moved[0] < 0.2 * moved[1], moved  # same scene and path kind, a shorter piece of the path
+
+
+def test_camera_weight_scales_the_camera_term_only():
+    b = data.training_batch(0, 1, 1, 2, (56, 42))
+    target = losses.normalise_targets(b["depth"], b["world_points"], b["pose_enc"], b["valid"])
+    cfg = config.tiny()
+    pred = model.forward(model.init_params(cfg, seed=0), jnp.asarray(b["images"]), cfg=cfg)
+    total, terms = losses.streamvggt_loss(pred, target, 1.0, False)
+    total5, terms5 = losses.streamvggt_loss(pred, target, 1.0, False, camera_weight=5 * losses.TERM_WEIGHTS["camera"])
+    np.testing.assert_allclose(float(terms5["camera"]), 5 * float(terms["camera"]), rtol=1e-6)
+    for name in ("depth", "points", "scale"):
+        assert float(terms5[name]) == float(terms[name])
+    np.testing.assert_allclose(float(total5), float(total) + 4 * float(terms["camera"]), rtol=1e-5)
+
+
+def test_a_run_saved_before_an_option_existed_resumes_with_its_default(tmp_path):
+    opts = trainer.TrainOptions(**TINY, out=str(tmp_path))
+    old = opts.to_json()
+    del old["span"], old["camera_weight"]  # a run written before these options
+    (tmp_path / "options.json").write_text(json.dumps(old))
+    trainer.check_options(opts, tmp_path)  # no error: the defaults are what the old run used
+    with pytest.raises(ValueError, match="camera_weight"):
+        trainer.check_options(trainer.TrainOptions(**TINY, camera_weight=1.0, out=str(tmp_path)), tmp_path)
+
+
+def test_cli_rejects_a_bad_span(capsys):
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["--span", "0.5,0.1"])
+    assert "MIN <= MAX" in capsys.readouterr().err
+
+
+def test_grow_gives_the_dino_preset_the_conv_weights():
+    from evict3r_jax.train import grow
+
+    small = model.init_params(config.small(), seed=1)
+    cfg = config.small_dino()
+    grown = grow.grow_dino_patch_embed(small, cfg, seed=2)
+    assert jax.tree_util.tree_structure(grown) == jax.tree_util.tree_structure(model.abstract_params(cfg))
+    encoder = grown["aggregator"]["patch_embed"]
+    np.testing.assert_array_equal(encoder["patch_embed"]["proj"]["kernel"],
+                                  small["aggregator"]["patch_embed"]["proj"]["kernel"])
+    fresh = model.init_params(cfg, seed=2)["aggregator"]["patch_embed"]["blocks"]
+    np.testing.assert_allclose(encoder["blocks"]["ls1"]["gamma"], 0.01 * fresh["ls1"]["gamma"])
+    for name in ("frame_blocks", "global_blocks"):
+        for a, b in zip(jax.tree_util.tree_leaves(grown["aggregator"][name]),
+                        jax.tree_util.tree_leaves(small["aggregator"][name])):
+            np.testing.assert_array_equal(a, b)
+    for head in ("camera_head", "depth_head", "point_head"):
+        for a, b in zip(jax.tree_util.tree_leaves(grown[head]), jax.tree_util.tree_leaves(small[head])):
+            np.testing.assert_array_equal(a, b)
+    out = model.forward(grown, jnp.zeros((1, 2, 42, 56, 3)), cfg=cfg)
+    assert np.isfinite(np.asarray(out["depth"])).all()
+    with pytest.raises(ValueError, match="DINOv2"):
+        grow.grow_dino_patch_embed(small, config.small())

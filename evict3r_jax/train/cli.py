@@ -22,6 +22,16 @@ def _size(text: str) -> tuple[int, int]:
     return width, height
 
 
+def _pair(text: str) -> tuple[float, float]:
+    try:
+        low, high = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"takes MIN,MAX (got {text!r})") from None
+    if not 0 < low <= high <= 1:
+        raise argparse.ArgumentTypeError(f"needs 0 < MIN <= MAX <= 1 (got {text!r})")
+    return low, high
+
+
 def build_parser() -> argparse.ArgumentParser:
     d = trainer.TrainOptions()
     p = argparse.ArgumentParser(prog="evict3r-jax train", description=__doc__,
@@ -33,6 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=d.batch, help="sequences per step")
     p.add_argument("--frames", type=int, default=d.frames, help="frames per sequence")
     p.add_argument("--size", type=_size, default=d.size, help="WIDTH,HEIGHT, multiples of 14 (default 112,84)")
+    p.add_argument("--span", type=_pair, default=d.span,
+                   help="MIN,MAX part of the camera path per clip, drawn log-uniformly (default: 0.2 to 0.6 uniform)")
     p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate")
     p.add_argument("--min-lr-ratio", type=float, default=d.min_lr_ratio)
     p.add_argument("--warmup", type=int, default=d.warmup, help="linear warmup steps")
@@ -42,6 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight of the scale anchor on predicted depth/points (0 = upstream's loss exactly)")
     p.add_argument("--no-fit", action="store_true",
                    help="regress the normalised targets directly instead of upstream's scale-and-shift fit")
+    p.add_argument("--camera-weight", type=float, default=d.camera_weight,
+                   help="weight of the camera loss term (default %(default)s, upstream's)")
     p.add_argument("--freeze", default="", help=f"comma-separated groups {sorted(trainer.FREEZE_GROUPS)} "
                                                 "or params-tree prefixes that get no update")
     p.add_argument("--seed", type=int, default=d.seed, help="init and data seed")
@@ -58,8 +72,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s: %(message)s")
     opts = trainer.TrainOptions(
         preset=args.preset, init=args.init, steps=args.steps, batch=args.batch, frames=args.frames,
-        size=args.size, lr=args.lr, min_lr_ratio=args.min_lr_ratio, warmup=args.warmup,
+        size=args.size, span=args.span, lr=args.lr, min_lr_ratio=args.min_lr_ratio, warmup=args.warmup,
         weight_decay=args.weight_decay, clip_norm=args.clip_norm, scale_anchor=args.scale_anchor, fit=not args.no_fit,
+        camera_weight=args.camera_weight,
         freeze=tuple(f for f in args.freeze.split(",") if f), seed=args.seed, out=args.out,
         checkpoint_every=args.checkpoint_every, log_every=args.log_every, progress=not args.no_progress,
         stop_at=args.stop_at)

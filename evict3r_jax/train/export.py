@@ -23,6 +23,8 @@ def run_options(run: Path) -> trainer.TrainOptions:
     saved = json.loads((run / "options.json").read_text())
     saved["size"] = tuple(saved["size"])
     saved["freeze"] = tuple(saved["freeze"])
+    if saved.get("span") is not None:
+        saved["span"] = tuple(saved["span"])
     return trainer.TrainOptions(**saved)
 
 

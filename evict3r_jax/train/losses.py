@@ -150,8 +150,8 @@ def scale_anchor_loss(pred: Float[Array, "b s h w c"], gt: Float[Array, "b s h w
     return jnp.mean(jnp.log(jnp.maximum(ratio, 1e-12)) ** 2)
 
 
-def streamvggt_loss(pred: dict, target: dict, scale_anchor: float = 0.0,
-                    fit: bool = True) -> tuple[Float[Array, ""], dict]:
+def streamvggt_loss(pred: dict, target: dict, scale_anchor: float = 0.0, fit: bool = True,
+                    camera_weight: float = TERM_WEIGHTS["camera"]) -> tuple[Float[Array, ""], dict]:
     """Total loss and its weighted terms.
 
     pred: the clip forward's outputs (depth [b, s, h, w], depth_conf, world_points [b, s, h, w, 3],
@@ -167,6 +167,10 @@ def streamvggt_loss(pred: dict, target: dict, scale_anchor: float = 0.0,
     fit: upstream's per-frame normalisation and closed-form scale and shift of the dense terms (default). The fit
     admits a negative scale, so a model trained from scratch may learn depth whose structure is inverted (it
     fits as well); fit=False regresses the normalised targets directly, as the VGGT paper's loss.
+
+    camera_weight: the camera term's weight (upstream's 20 by default). A model trained from scratch learns depth
+    from each frame alone long before its camera token learns to compare frames; a larger weight gives the
+    cross-frame signal more of the shared layers' gradient.
     """
     valid = target["valid"]
     # Upstream falls back to every pixel when a frame has no valid pixel in the whole batch.
@@ -178,7 +182,8 @@ def streamvggt_loss(pred: dict, target: dict, scale_anchor: float = 0.0,
         "points": _per_frame_mean(pred["world_points"], target["world_points"], pred["world_points_conf"], valid,
                                   fit),
     }
-    weighted = {name: TERM_WEIGHTS[name] * value for name, value in terms.items()}
+    weights = {**TERM_WEIGHTS, "camera": camera_weight}
+    weighted = {name: weights[name] * value for name, value in terms.items()}
     if scale_anchor:
         weighted["scale"] = scale_anchor * (
             scale_anchor_loss(pred["depth"][..., None], target["depth"][..., None], valid)

@@ -51,12 +51,15 @@ class TrainOptions:
       preset: model preset (config.PRESETS); init: a converted checkpoint directory or an .npz params file to
         start from (fine-tuning) instead of random weights (seed ``seed``).
       steps, batch, frames, size: schedule length and batch shape (size = (width, height), multiples of 14).
+      span: (min, max) part of the camera path a clip covers, drawn log-uniformly per clip (data.clip_span);
+        None: the generator's own draw (0.2 to 0.6).
       lr, min_lr_ratio, warmup, weight_decay, b1, b2, clip_norm: AdamW with linear warmup to ``lr``, cosine
         decay to ``lr * min_lr_ratio``, gradient clipping by global norm (upstream: betas 0.9/0.95, wd 0.05, clip
         1.0); weight decay applies to kernels only (not biases, norms, tokens), as upstream's param groups.
       scale_anchor: weight of losses.scale_anchor_loss (0 gives upstream's loss exactly; from scratch the
         prediction's scale must be held, see losses.streamvggt_loss).
       fit: upstream's scale-and-shift fit in the dense terms (False: direct regression, see losses).
+      camera_weight: weight of the camera term (upstream's 20; see losses.streamvggt_loss).
       freeze: parameter groups (FREEZE_GROUPS keys or tree prefixes) that get no update.
       out: run directory (checkpoints/, metrics.jsonl, options.json); checkpoint_every, keep: orbax cadence.
       stop_at: end this invocation after that step, with a checkpoint (run the same command again to go on):
@@ -69,6 +72,7 @@ class TrainOptions:
     batch: int = 2
     frames: int = 6
     size: tuple[int, int] = (112, 84)
+    span: tuple[float, float] | None = None
     lr: float = 5e-4
     min_lr_ratio: float = 0.02
     warmup: int = 200
@@ -78,6 +82,7 @@ class TrainOptions:
     clip_norm: float = 1.0
     scale_anchor: float = 1.0
     fit: bool = True
+    camera_weight: float = losses.TERM_WEIGHTS["camera"]
     freeze: tuple[str, ...] = ()
     seed: int = 0
     out: str = "runs/train"
@@ -132,14 +137,15 @@ def make_optimizer(opts: TrainOptions, params: dict) -> optax.GradientTransforma
     return optax.apply_if_finite(labelled, max_consecutive_errors=50)
 
 
-def loss_fn(params: dict, batch: dict, cfg: config.ModelConfig, scale_anchor: float = 0.0, fit: bool = True):
+def loss_fn(params: dict, batch: dict, cfg: config.ModelConfig, scale_anchor: float = 0.0, fit: bool = True,
+            camera_weight: float = losses.TERM_WEIGHTS["camera"]):
     target = losses.normalise_targets(batch["depth"], batch["world_points"], batch["pose_enc"], batch["valid"])
     pred = model.forward(params, batch["images"], cfg=cfg)
-    return losses.streamvggt_loss(pred, target, scale_anchor, fit)
+    return losses.streamvggt_loss(pred, target, scale_anchor, fit, camera_weight)
 
 
 def make_train_step(cfg: config.ModelConfig, optimizer: optax.GradientTransformation, scale_anchor: float = 0.0,
-                    fit: bool = True, freeze=()):
+                    fit: bool = True, freeze=(), camera_weight: float = losses.TERM_WEIGHTS["camera"]):
     """jit-compiled ``(params, opt_state, batch) -> (params, opt_state, metrics)``; params and state donated.
     The ``freeze`` groups (as for make_optimizer) enter the loss through ``stop_gradient``: no backward pass runs
     into them and their gradients are zeros, so a frozen encoder keeps neither activations nor gradients for
@@ -150,7 +156,7 @@ def make_train_step(cfg: config.ModelConfig, optimizer: optax.GradientTransforma
         if prefixes:
             params = jax.tree_util.tree_map_with_path(
                 lambda path, x: jax.lax.stop_gradient(x) if _path_name(path).startswith(prefixes) else x, params)
-        return loss_fn(params, batch, cfg, scale_anchor, fit)
+        return loss_fn(params, batch, cfg, scale_anchor, fit, camera_weight)
 
     def step(params, opt_state, batch):
         (loss, terms), grads = jax.value_and_grad(frozen_loss, has_aux=True)(params, batch)
@@ -165,7 +171,7 @@ def make_train_step(cfg: config.ModelConfig, optimizer: optax.GradientTransforma
 @functools.lru_cache(maxsize=8)
 def _compiled_step(cfg: config.ModelConfig, opts: TrainOptions):
     optimizer = make_optimizer(opts, model.abstract_params(cfg))
-    return optimizer, make_train_step(cfg, optimizer, opts.scale_anchor, opts.fit, opts.freeze)
+    return optimizer, make_train_step(cfg, optimizer, opts.scale_anchor, opts.fit, opts.freeze, opts.camera_weight)
 
 
 def compiled_step(cfg: config.ModelConfig, opts: TrainOptions):
@@ -191,7 +197,7 @@ def step_memory(opts: TrainOptions) -> dict[str, int]:
              "world_points": jax.ShapeDtypeStruct((b, s, height, width, 3), jnp.float32),
              "valid": jax.ShapeDtypeStruct((b, s, height, width), jnp.bool_),
              "pose_enc": jax.ShapeDtypeStruct((b, s, 9), jnp.float32)}
-    step = make_train_step(cfg, optimizer, opts.scale_anchor, opts.fit, opts.freeze)
+    step = make_train_step(cfg, optimizer, opts.scale_anchor, opts.fit, opts.freeze, opts.camera_weight)
     opt_state = jax.eval_shape(optimizer.init, abstract)
     compiled = step.lower(abstract, opt_state, batch).compile()
     stats = compiled.memory_analysis()
@@ -228,6 +234,9 @@ def check_options(opts, out: Path, cadence: frozenset = CADENCE_FIELDS) -> None:
     current = opts.to_json()
     if saved_path.exists():
         saved = json.loads(saved_path.read_text())
+        # An option the saved run predates had its default value there.
+        defaults = {f.name: f.default for f in dataclasses.fields(opts)}
+        saved = {k: saved.get(k, json.loads(json.dumps(defaults.get(k)))) for k in current}
         differ = {k: (saved.get(k), v) for k, v in current.items()
                   if k not in cadence | {"steps"} and json.loads(json.dumps(v)) != saved.get(k)}
         if differ:
@@ -283,7 +292,7 @@ def train(opts: TrainOptions) -> dict:
     t0 = time.perf_counter()
     with log_path.open("a") as log:
         for step in range(start, end):
-            batch = data.training_batch(opts.seed, step, opts.batch, opts.frames, opts.size)
+            batch = data.training_batch(opts.seed, step, opts.batch, opts.frames, opts.size, opts.span)
             params, opt_state, metrics = step_fn(params, opt_state, batch)
             done = step + 1
             if done % opts.log_every == 0 or done == opts.steps or done == start + 1:
