@@ -172,6 +172,19 @@ def test_threads_setting(monkeypatch):
         jax.jit(cpu_attention.cache_attention, static_argnums=(4, 5))(q, k, v, allowed, 256, False)
 
 
+def test_key_totals_are_the_same_on_every_run(monkeypatch):
+    """The statistic is summed per worker over a fixed set of (head, query tile) tasks, then over the workers in
+    order: repeated calls give the same bits (a ranking must not flip between two runs of one stream)."""
+    monkeypatch.setenv("EVICT3R_CPU_THREADS", "3")   # more workers than cores: the tasks' timing varies
+    fn = jax.jit(cpu_attention.cache_attention, static_argnums=(4, 5))
+    q, k, v, allowed = _inputs(3, 200, 1024, 32, 0.7, seed=4)
+    first = np.asarray(fn(q, k, v, allowed, 256, True)[1])
+    ref = np.asarray(_blocked(q, k, v, allowed, 256, True)[1])
+    assert _rel(first, ref) < 1e-5
+    for _ in range(5):
+        np.testing.assert_array_equal(np.asarray(fn(q + 0.0, k, v, allowed, 256, True)[1]), first)
+
+
 def test_unavailable_reasons(monkeypatch, tmp_path):
     """No compiler, a compiler that fails, or the kernel turned off: a reason, and "auto" uses XLA's attention."""
     cpu_attention._load.cache_clear()

@@ -12,8 +12,17 @@
 // evicted slot costs nothing and no block needs a mask), and the work is split over heads x query tiles.
 //
 //   pass 0  per head: q^T scaled, the allowed keys packed 8 at a time, the allowed values compacted
-//   pass 1  per (head, 64-query tile): online softmax over key chunks (64 or 128 keys) -> out, and each row's log-sum-exp
-//   pass 2  (with_totals) per key chunk: exp(s - lse) summed over heads and queries -> totals
+//   pass 1  per (head, 64-query tile): online softmax over key chunks (64 or 128 keys) -> out, and each row's
+//           log-sum-exp; with_totals, the tile's exp(s - running max) of every chunk are kept (the whole row of
+//           keys, n x 64 floats) with the running maxima, and once the row's log-sum-exp is known they are
+//           scaled by exp(running max - lse) and summed over the tile's queries into the worker's totals
+//   last    (with_totals) the workers' totals summed in worker order (deterministic for a thread count)
+//
+// The statistic needs each row's final log-sum-exp, so it cannot be summed while the row is streamed. Keeping
+// the tile's probabilities (4 MiB per worker for 16k keys) costs less than computing the logits a second time,
+// as an earlier pass 2 did: on mid's shapes (6 heads x 1041 queries x 64, 15615 allowed keys; AMD EPYC, 2
+// threads, two alternating runs) the statistic added 50-53% to the attention that way (97-101 -> 149-151 ms)
+// and adds 10-16% this way (85 -> 93-98 ms).
 //
 // Logits are computed transposed, st[key][query], with vectors along the queries: the softmax's max and sum are
 // vertical vector ops, and P v then broadcasts 8 consecutive floats of one row of st (as a packed GEMM would).
@@ -351,6 +360,20 @@ void parallel_for(int64_t tasks, int threads, F&& body) {
   for (auto& th : pool) th.join();
 }
 
+// Tasks t = w, w + T, w + 2T, ... on worker w of T: which worker sums which tasks is fixed, so per-worker
+// partial sums added in worker order give the same result on every run with the same thread count.
+template <typename F>
+void parallel_for_static(int64_t tasks, int threads, F&& body) {
+  threads = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, tasks)));
+  auto worker = [&](int w) {
+    for (int64_t t = w; t < tasks; t += threads) body(t, w);
+  };
+  std::vector<std::thread> pool;
+  for (int w = 1; w < threads; ++w) pool.emplace_back(worker, w);
+  worker(0);
+  for (auto& th : pool) th.join();
+}
+
 int default_threads() {
   cpu_set_t set;
   if (sched_getaffinity(0, sizeof(set), &set) == 0) return std::max(1, CPU_COUNT(&set));
@@ -362,8 +385,11 @@ inline int64_t round_up(int64_t x, int64_t to) { return (x + to - 1) / to * to; 
 // Packed operands, grown and reused across calls (fresh pages every call would cost page faults per layer);
 // at most about twice one layer's allowed keys and values.
 struct Scratch {
-  std::vector<float> qt, kp, vc, lse;
+  std::vector<float> qt, kp, vc;
   std::vector<int32_t> idx;
+  // with_totals, per worker: a tile's kept probabilities [n_pad][kQueryTile], their running maxima
+  // [chunks][kQueryTile], and the worker's totals [n].
+  std::vector<std::vector<float>> kept, maxima, partial;
 };
 
 #if EVICT3R_AMX
@@ -415,11 +441,9 @@ void attention(const float* q, const KV* k, const KV* v, const bool* allowed, in
   grow(scratch.qt, h * D * m_pad);
   grow(scratch.kp, h * n_pad * D);
   grow(scratch.vc, h * n_pad * D);
-  grow(scratch.lse, h * m_pad);
   float* const qt_all = scratch.qt.data();
   float* const kp_all = scratch.kp.data();
   float* const vc_all = scratch.vc.data();
-  float* const lse = scratch.lse.data();
 #if EVICT3R_AMX
   constexpr bool kBits = std::is_same<KV, uint16_t>::value;
   const bool amx = kBits && D % 32 == 0 && amx_granted();
@@ -476,22 +500,40 @@ void attention(const float* q, const KV* k, const KV* v, const bool* allowed, in
     }
   });
 
-  parallel_for(h * q_tiles, threads, [&](int64_t task) {
+  const int workers = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, h * q_tiles)));
+  if (with_totals) {
+    scratch.kept.resize(workers);
+    scratch.maxima.resize(workers);
+    scratch.partial.resize(workers);
+    for (int w = 0; w < workers; ++w) {
+      grow(scratch.kept[w], n_pad * kQueryTile);
+      grow(scratch.maxima[w], (chunks + 1) * kQueryTile);
+      scratch.partial[w].assign(std::max<int64_t>(n, 1), 0.0f);
+    }
+  }
+
+  auto tile = [&](int64_t task, int w) {
 #if EVICT3R_AMX
     if (amx) configure_tiles();
 #endif
     const int64_t hh = task / q_tiles, i0 = (task % q_tiles) * kQueryTile;
     const float* vc = vc_all + hh * n_pad * D;
-    alignas(64) float st[kKeyChunk * kQueryTile];
+    alignas(64) float st_own[kKeyChunk * kQueryTile];
     alignas(64) uint32_t sp[kKeyChunk / 2 * kQueryTile];  // the AMX path's probability pairs
     alignas(64) float o[kQueryTile * D] = {};  // rows [r][d]; the AMX path keeps it transposed, [d][r]
+    // with_totals, each chunk's probabilities are written where they are kept (no copy).
+    float* const kept = with_totals ? scratch.kept[w].data() : nullptr;
+    float* const maxima = with_totals ? scratch.maxima[w].data() : nullptr;
     vf mx[kQueryVecs], den[kQueryVecs], corr[kQueryVecs];
     for (int i = 0; i < kQueryVecs; ++i) mx[i] = splat(-std::numeric_limits<float>::infinity()), den[i] = vf{};
     for (int64_t c0 = 0; c0 < n; c0 += kKeyChunk) {
       const int valid = static_cast<int>(std::min<int64_t>(kKeyChunk, n - c0));
       const int ncols = static_cast<int>(round_up(valid, key_step));
+      float* st = with_totals ? kept + c0 * kQueryTile : st_own;
       chunk_logits(hh, i0, c0, ncols, st);
       const bool moved = softmax_chunk(st, valid, ncols, mx, den, corr);  // some row's running max moved
+      if (with_totals)
+        for (int i = 0; i < kQueryVecs; ++i) store(maxima + (c0 / kKeyChunk) * kQueryTile + i * kLanes, mx[i]);
 #if EVICT3R_AMX
       if (amx) {
         if (moved)
@@ -513,44 +555,44 @@ void attention(const float* q, const KV* k, const KV* v, const bool* allowed, in
       tile_pv<D>(st, ncols, vc + c0 * D, o);
     }
     const int64_t rows = std::min<int64_t>(kQueryTile, m - i0);
+    alignas(64) float row_lse[kQueryTile];
     for (int64_t r = 0; r < rows; ++r) {
       const float dr = std::max(den[r / kLanes][r % kLanes], std::numeric_limits<float>::min());  // no key: 0
       float* dst = out + (hh * m + i0 + r) * D;
       for (int dd = 0; dd < D; ++dd) dst[dd] = (amx ? o[dd * kQueryTile + r] : o[r * D + dd]) / dr;
-      lse[hh * m_pad + i0 + r] = mx[r / kLanes][r % kLanes] + std::log(dr);
+      row_lse[r] = mx[r / kLanes][r % kLanes] + std::log(dr);
     }
-    for (int64_t r = rows; r < kQueryTile; ++r) lse[hh * m_pad + i0 + r] = std::numeric_limits<float>::infinity();
-  });
-
-  if (!with_totals) return;
-  std::fill(totals, totals + c, 0.0f);
-  parallel_for(chunks, threads, [&](int64_t chunk) {
-#if EVICT3R_AMX
-    if (amx) configure_tiles();
-#endif
-    const int64_t c0 = chunk * kKeyChunk;
-    const int valid = static_cast<int>(std::min<int64_t>(kKeyChunk, n - c0));
-    const int ncols = static_cast<int>(round_up(valid, key_step));
-    alignas(64) float st[kKeyChunk * kQueryTile];
-    std::vector<vf> col(valid, vf{});
-    for (int64_t hh = 0; hh < h; ++hh) {
-      for (int64_t i0 = 0; i0 < m_pad; i0 += kQueryTile) {
-        chunk_logits(hh, i0, c0, ncols, st);
-        vf shift[kQueryVecs], keep[kQueryVecs];  // padded query rows: lse = inf, and masked to exactly 0
-        for (int i = 0; i < kQueryVecs; ++i) {
-          shift[i] = load(lse + hh * m_pad + i0 + i * kLanes);
-          for (int l = 0; l < kLanes; ++l) keep[i][l] = i0 + i * kLanes + l < m ? 1.0f : 0.0f;
-        }
-        for (int j = 0; j < valid; ++j) {
-          vf part{};
-          for (int i = 0; i < kQueryVecs; ++i) part += keep[i] * vexp(load(st + j * kQueryTile + i * kLanes) - shift[i]);
-          col[j] += part;
-        }
+    if (!with_totals) return;
+    // p = exp(s - max_c) exp(max_c - lse), max_c the running max when chunk c was exponentiated; the padded
+    // query rows get a factor of exactly 0.
+    for (int64_t r = rows; r < kQueryTile; ++r) row_lse[r] = std::numeric_limits<float>::infinity();
+    float* const partial = scratch.partial[w].data();
+    for (int64_t c0 = 0; c0 < n; c0 += kKeyChunk) {
+      const int valid = static_cast<int>(std::min<int64_t>(kKeyChunk, n - c0));
+      const float* chunk_max = maxima + (c0 / kKeyChunk) * kQueryTile;
+      vf factor[kQueryVecs];
+      for (int i = 0; i < kQueryVecs; ++i)
+        factor[i] = vexp(load(chunk_max + i * kLanes) - load(row_lse + i * kLanes));
+      const float* st = kept + c0 * kQueryTile;
+      for (int j = 0; j < valid; ++j) {
+        vf part{};
+        for (int i = 0; i < kQueryVecs; ++i) part += load(st + j * kQueryTile + i * kLanes) * factor[i];
+        partial[c0 + j] += hsum(part);
       }
     }
-    const float inv_h = 1.0f / static_cast<float>(h);
-    for (int j = 0; j < valid; ++j) totals[idx[c0 + j]] = hsum(col[j]) * inv_h;
-  });
+  };
+  if (!with_totals) {
+    parallel_for(h * q_tiles, threads, [&](int64_t task) { tile(task, 0); });
+    return;
+  }
+  parallel_for_static(h * q_tiles, workers, tile);
+  std::fill(totals, totals + c, 0.0f);
+  const float inv_h = 1.0f / static_cast<float>(h);
+  for (int64_t j = 0; j < n; ++j) {
+    float sum = 0.0f;
+    for (int w = 0; w < workers; ++w) sum += scratch.partial[w][j];
+    totals[idx[j]] = sum * inv_h;
+  }
 }
 
 template <ffi::DataType KV>
