@@ -227,8 +227,9 @@ def small_track() -> ModelConfig:
 def small_dino() -> ModelConfig:
     """``small`` with a one-block DINOv2 patch embed instead of the plain conv. The conv gives the aggregator's
     tokens no position of their own (RoPE steers where attention looks, but moves no position into the values),
-    so comparing two frames' views (their relative pose) is hard for a 4-layer model; the DINOv2 encoder adds an
-    absolute position embedding, as the real model's has (see README, Training)."""
+    which may be why the shipped model never learned to compare two frames' views; the DINOv2 encoder adds an
+    absolute position embedding, as the real model's has. In the runs tried so far it did not change that
+    (README, Training); ``train.grow`` starts it from ``small`` weights."""
     return small().replace(patch_embed="dinov2", dino=DinoConfig(embed_dim=64, depth=1, num_heads=4, img_size=112))
 
 

@@ -168,9 +168,9 @@ def streamvggt_loss(pred: dict, target: dict, scale_anchor: float = 0.0, fit: bo
     admits a negative scale, so a model trained from scratch may learn depth whose structure is inverted (it
     fits as well); fit=False regresses the normalised targets directly, as the VGGT paper's loss.
 
-    camera_weight: the camera term's weight (upstream's 20 by default). A model trained from scratch learns depth
-    from each frame alone long before its camera token learns to compare frames; a larger weight gives the
-    cross-frame signal more of the shared layers' gradient.
+    camera_weight: the camera term's weight (upstream's 20 by default): a larger one gives the only cross-frame
+    signal more of the shared layers' gradient (for the shipped small model, 50 and 100 did not make its poses
+    depend on the images; README, Training).
     """
     valid = target["valid"]
     # Upstream falls back to every pixel when a frame has no valid pixel in the whole batch.
