@@ -205,8 +205,6 @@ def test_every_policy_in_one_program():
         assert (np.asarray(outs[p]["stats"]["valid_tokens"]) <= np.array([[2 * N], [3 * N]])).all(), p
 
 
-
-
 @pytest.mark.parametrize("layout", ["stacked", "members"])
 def test_sweep_of_independent_streams_equals_each_stream_alone(layout):
     """independent_frames: member i steps its own frame [K, h, w, 3] (no shared patch embedding)."""
@@ -223,6 +221,7 @@ def test_sweep_of_independent_streams_equals_each_stream_alone(layout):
             o, alone[i] = step_one(params, alone[i], jnp.asarray(streams[i][t]))
             assert rel_err(o["depth"], outs["depth"][i]) < 1e-5
             assert retained(alone[i]) == retained(sweep.unstack(states, i))
+
 
 def test_sweep_layout_errors():
     cfg, _ = tiny()

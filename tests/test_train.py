@@ -211,10 +211,10 @@ def test_claim_replots_a_finished_run_without_measuring(tmp_path, capsys):
 
 
 def test_clip_spans_are_drawn_in_their_range_by_the_clip_seed():
-    spans = [data.clip_span(seed, (0.05, 0.5)) for seed in range(200)]
+    spans = [data.clip_span(data.clip_rng(seed), (0.05, 0.5)) for seed in range(200)]
     assert min(spans) >= 0.05 and max(spans) <= 0.5 and np.median(spans) < 0.275  # log-uniform: below the middle
-    assert spans == [data.clip_span(seed, (0.05, 0.5)) for seed in range(200)]
-    assert data.clip_span(3, None) is None
+    assert spans == [data.clip_span(data.clip_rng(seed), (0.05, 0.5)) for seed in range(200)]
+    assert data.clip_span(data.clip_rng(3), None) is None
     short = data.training_batch(0, 0, 1, 4, (56, 42), span=(0.02, 0.02))
     long = data.training_batch(0, 0, 1, 4, (56, 42), span=(0.9, 0.9))
     moved = [np.linalg.norm(np.diff(b["pose_enc"][0, :, :7], axis=0), axis=-1).sum() for b in (short, long)]

@@ -343,35 +343,37 @@ void amx_pv(const uint16_t* vt, int64_t ldv, const uint32_t* sp, int ncols, floa
 }
 #endif
 
+// Workers for ``tasks`` tasks on at most ``threads`` threads.
+inline int worker_count(int64_t tasks, int threads) {
+  return static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, tasks)));
+}
+
+// worker(w) for w < workers, worker 0 on the calling thread.
+template <typename F>
+void on_workers(int workers, F&& worker) {
+  std::vector<std::thread> pool;
+  for (int w = 1; w < workers; ++w) pool.emplace_back(worker, w);
+  worker(0);
+  for (auto& th : pool) th.join();
+}
+
+// Tasks handed out as workers free up (balances a core that another process slows).
 template <typename F>
 void parallel_for(int64_t tasks, int threads, F&& body) {
-  threads = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, tasks)));
-  if (threads == 1) {
-    for (int64_t t = 0; t < tasks; ++t) body(t);
-    return;
-  }
   std::atomic<int64_t> next{0};
-  auto worker = [&] {
+  on_workers(worker_count(tasks, threads), [&](int) {
     for (int64_t t; (t = next.fetch_add(1)) < tasks;) body(t);
-  };
-  std::vector<std::thread> pool;
-  for (int i = 1; i < threads; ++i) pool.emplace_back(worker);
-  worker();
-  for (auto& th : pool) th.join();
+  });
 }
 
 // Tasks t = w, w + T, w + 2T, ... on worker w of T: which worker sums which tasks is fixed, so per-worker
 // partial sums added in worker order give the same result on every run with the same thread count.
 template <typename F>
 void parallel_for_static(int64_t tasks, int threads, F&& body) {
-  threads = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, tasks)));
-  auto worker = [&](int w) {
-    for (int64_t t = w; t < tasks; t += threads) body(t, w);
-  };
-  std::vector<std::thread> pool;
-  for (int w = 1; w < threads; ++w) pool.emplace_back(worker, w);
-  worker(0);
-  for (auto& th : pool) th.join();
+  const int workers = worker_count(tasks, threads);
+  on_workers(workers, [&](int w) {
+    for (int64_t t = w; t < tasks; t += workers) body(t, w);
+  });
 }
 
 int default_threads() {
@@ -500,7 +502,7 @@ void attention(const float* q, const KV* k, const KV* v, const bool* allowed, in
     }
   });
 
-  const int workers = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, h * q_tiles)));
+  const int workers = worker_count(h * q_tiles, threads);
   if (with_totals) {
     scratch.kept.resize(workers);
     scratch.maxima.resize(workers);

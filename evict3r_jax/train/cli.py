@@ -22,11 +22,19 @@ def _size(text: str) -> tuple[int, int]:
     return width, height
 
 
-def _pair(text: str) -> tuple[float, float]:
-    try:
-        low, high = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"takes MIN,MAX (got {text!r})") from None
+def pair(kind):
+    """An argparse type for ``A,B`` of ``kind``."""
+    def parse(text):
+        try:
+            a, b = (kind(v) for v in text.split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected A,B (got {text!r})") from None
+        return a, b
+    return parse
+
+
+def _span(text: str) -> tuple[float, float]:
+    low, high = pair(float)(text)
     if not 0 < low <= high <= 1:
         raise argparse.ArgumentTypeError(f"needs 0 < MIN <= MAX <= 1 (got {text!r})")
     return low, high
@@ -43,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=d.batch, help="sequences per step")
     p.add_argument("--frames", type=int, default=d.frames, help="frames per sequence")
     p.add_argument("--size", type=_size, default=d.size, help="WIDTH,HEIGHT, multiples of 14 (default 112,84)")
-    p.add_argument("--span", type=_pair, default=d.span,
+    p.add_argument("--span", type=_span, default=d.span,
                    help="MIN,MAX part of the camera path per clip, drawn log-uniformly (default: 0.2 to 0.6 uniform)")
     p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate")
     p.add_argument("--min-lr-ratio", type=float, default=d.min_lr_ratio)

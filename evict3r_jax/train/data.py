@@ -27,20 +27,25 @@ def sequence_arrays(seq) -> dict[str, np.ndarray]:
                 pose_enc=pose_enc.astype(np.float32))
 
 
-def clip_span(seed: int, span: tuple[float, float] | None) -> float | None:
-    """The part of the camera path a training clip covers: drawn log-uniformly from ``span`` = (min, max) by the
-    clip's seed (short spans: slow motion, long: fast), or None for the generator's own draw (0.2 to 0.6)."""
+def clip_rng(seed: int) -> np.random.Generator:
+    """The generator of a training clip's own draws (its span first), from the clip's seed."""
+    return np.random.default_rng([seed, 11])
+
+
+def clip_span(rng: np.random.Generator, span: tuple[float, float] | None) -> float | None:
+    """The part of the camera path a training clip covers: drawn log-uniformly from ``span`` = (min, max) (short
+    spans: slow motion, long: fast), or None (nothing drawn) for the generator's own draw (0.2 to 0.6)."""
     if span is None:
         return None
     low, high = span
-    return float(np.exp(np.random.default_rng([seed, 11]).uniform(np.log(low), np.log(high))))
+    return float(np.exp(rng.uniform(np.log(low), np.log(high))))
 
 
 def training_batch(run_seed: int, step: int, batch: int, frames: int, size: tuple[int, int],
                    span: tuple[float, float] | None = None) -> dict[str, np.ndarray]:
     """Batch of ``batch`` random sequences of ``frames`` frames at ``size`` = (width, height) for one step."""
     seeds = [training_seed(run_seed, step, i, batch) for i in range(batch)]
-    items = [sequence_arrays(scenes.random_sequence(seed, frames, size, span=clip_span(seed, span)))
+    items = [sequence_arrays(scenes.random_sequence(seed, frames, size, span=clip_span(clip_rng(seed), span)))
              for seed in seeds]
     return {key: np.stack([item[key] for item in items]) for key in items[0]}
 

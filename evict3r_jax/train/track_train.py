@@ -54,6 +54,7 @@ import orbax.checkpoint as ocp
 from evict3r_jax import aggregator, config, model, pretrained, scenes, track_truth
 from evict3r_jax.heads import track
 from evict3r_jax.train import data, trainer
+from evict3r_jax.train.cli import pair
 
 logger = logging.getLogger(__name__)
 
@@ -121,8 +122,8 @@ def clip(seed: int, frames: int, size: tuple[int, int], queries: int, span: tupl
          pair_noise: float = 0.0) -> dict:
     """One training clip: images [s, h, w, 3], query_points [q, 2], tracks [s, q, 2], visible [s, q] and
     pair_init [s - 1, q, 2] (frame t's start of the pair loss: the truth at frame t - 1 plus N(0, pair_noise) px)."""
-    rng = np.random.default_rng([seed, 11])
-    seq = scenes.random_sequence(seed, frames, size, span=float(np.exp(rng.uniform(*np.log(span)))))
+    rng = data.clip_rng(seed)
+    seq = scenes.random_sequence(seed, frames, size, span=data.clip_span(rng, span))
     h, w = seq.depths.shape[1:]
     points = track_truth.random_queries(rng, (h, w), queries)
     truth = track_truth.ground_truth_tracks(seq, points)
@@ -402,16 +403,6 @@ def export(run: str | Path, name: str, command: str = "", metrics: dict | None =
 
 
 # ------------------------------------------------------------------------------------------------ command line
-def _pair(kind):
-    def parse(text):
-        try:
-            a, b = (kind(v) for v in text.split(","))
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected A,B (got {text!r})") from None
-        return a, b
-    return parse
-
-
 def build_parser() -> argparse.ArgumentParser:
     d = TrackTrainOptions()
     p = argparse.ArgumentParser(prog="python -m evict3r_jax.train.track_train", description=__doc__,
@@ -423,8 +414,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=d.batch)
     p.add_argument("--frames", type=int, default=d.frames)
     p.add_argument("--queries", type=int, default=d.queries)
-    p.add_argument("--size", type=_pair(int), default=d.size, help="WIDTH,HEIGHT")
-    p.add_argument("--span", type=_pair(float), default=d.span, help="MIN,MAX part of the camera path per clip")
+    p.add_argument("--size", type=pair(int), default=d.size, help="WIDTH,HEIGHT")
+    p.add_argument("--span", type=pair(float), default=d.span, help="MIN,MAX part of the camera path per clip")
     p.add_argument("--lr", type=float, default=d.lr)
     p.add_argument("--warmup", type=int, default=d.warmup)
     p.add_argument("--pair-weight", type=float, default=d.pair_weight,
