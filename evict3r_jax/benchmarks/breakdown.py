@@ -245,7 +245,7 @@ def jax_components(params: dict, cfg: ModelConfig, frame, state: cache.StreamSta
         ("global blocks (with statistic)", global_blocks(True), (pa["global_blocks"], tokens, state.kv)),
         ("  global attention core", attention_core(False), (q, kv_after.k, kv_after.v, kv_after.valid)),
         ("  attention core + key statistic", attention_core(True), (q, kv_after.k, kv_after.v, kv_after.valid)),
-        ("eviction (evict3r rank and sort)", evict, (kv_after, ev_state, stats_full)),
+        ("eviction (evict3r rank and select)", evict, (kv_after, ev_state, stats_full)),
         ("camera head", camera_head, (params["camera_head"], layer_out[collect.index(cfg.depth - 1)],
                                       state.camera)),
         ("depth head", dense_head("exp"), (params["depth_head"], layer_out)),

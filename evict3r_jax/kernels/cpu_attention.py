@@ -32,9 +32,11 @@ from evict3r_jax import hardware
 
 logger = logging.getLogger("evict3r_jax.kernels")
 
-SOURCE = Path(__file__).with_name("cpu_attention.cc")
+# One library holds the CPU kernels: this attention and the eviction's selection (cpu_select.py).
+SOURCES = (Path(__file__).with_name("cpu_attention.cc"), Path(__file__).with_name("cpu_select.cc"))
 TARGET = "evict3r_cache_attention"            # keys and values f32
 TARGET_BF16 = "evict3r_cache_attention_bf16"  # keys and values bf16 (q is f32 in both)
+TARGET_SELECT = "evict3r_evict_select"        # eviction.evict's kept slots
 DTYPES = (jnp.float32, jnp.bfloat16)
 HEAD_DIMS = (16, 32, 64, 128)
 # The target: this CPU by default; EVICT3R_KERNEL_MARCH (a gcc -march value) builds for another one, e.g.
@@ -47,7 +49,7 @@ def _library_path(compiler: str) -> Path:
     version = subprocess.run([compiler, "--version"], capture_output=True, text=True, check=True).stdout
     import jaxlib
 
-    parts = [SOURCE.read_text(), " ".join(FLAGS), version, jaxlib.__version__, hardware.cpu_flags_line()]
+    parts = [*(source.read_text() for source in SOURCES), " ".join(FLAGS), version, jaxlib.__version__, hardware.cpu_flags_line()]
     key = hashlib.sha256("\n".join(parts).encode()).hexdigest()[:16]
     root = Path(os.environ.get("EVICT3R_KERNEL_CACHE", Path.home() / ".cache" / "evict3r_jax" / "kernels"))
     return root.expanduser() / f"cpu_attention-{key}.so"
@@ -59,7 +61,7 @@ def _build(compiler: str, destination: Path) -> None:
     fd, staging = tempfile.mkstemp(suffix=".so", dir=destination.parent)
     os.close(fd)
     try:
-        cmd = [compiler, *FLAGS, "-I", jax.ffi.include_dir(), str(SOURCE), "-o", staging, "-lpthread"]
+        cmd = [compiler, *FLAGS, "-I", jax.ffi.include_dir(), *map(str, SOURCES), "-o", staging, "-lpthread"]
         result = subprocess.run(cmd, capture_output=True, text=True)
         if result.returncode != 0:
             raise RuntimeError(f"{' '.join(cmd)} failed:\n{result.stderr[-2000:]}")
@@ -80,12 +82,13 @@ def _load() -> str | None:
     try:
         path = _library_path(compiler)
         if not path.exists():
-            logger.info("building the CPU attention kernel into %s", path)
+            logger.info("building the CPU kernels into %s", path)
             _build(compiler, path)
         library = ctypes.cdll.LoadLibrary(str(path))
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(library.Evict3rCacheAttention), platform="cpu")
         jax.ffi.register_ffi_target(TARGET_BF16, jax.ffi.pycapsule(library.Evict3rCacheAttentionBf16),
                                     platform="cpu")
+        jax.ffi.register_ffi_target(TARGET_SELECT, jax.ffi.pycapsule(library.Evict3rEvictSelect), platform="cpu")
     except (OSError, RuntimeError, subprocess.SubprocessError) as error:
         logger.warning("CPU attention kernel unavailable, using the XLA blocked attention: %s", error)
         return str(error)
