@@ -273,3 +273,34 @@ def test_grow_gives_the_dino_preset_the_conv_weights():
     assert np.isfinite(np.asarray(out["depth"])).all()
     with pytest.raises(ValueError, match="DINOv2"):
         grow.grow_dino_patch_embed(small, config.small())
+
+
+def test_matching_probe_pairs_are_rolled_copies_with_the_matching_turn():
+    from evict3r_jax import geometry
+    from evict3r_jax.train import matching_probe
+
+    images, enc = matching_probe.rolled_pair(11, 2, (56, 42), 14, 8.0)
+    np.testing.assert_array_equal(images[1], np.roll(images[0], 28, axis=1))
+    extrinsics, intrinsics = geometry.pose_encoding_to_extri_intri(jnp.asarray(enc), (42, 56))
+    np.testing.assert_allclose(np.asarray(extrinsics[0]), np.eye(3, 4), atol=1e-6)
+    turn = np.asarray(extrinsics[1, :, :3])
+    np.testing.assert_allclose(np.degrees(np.arctan2(turn[0, 2], turn[0, 0])), 16.0, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(intrinsics[1]), np.asarray(intrinsics[0]), rtol=1e-6)
+    _, still = matching_probe.rolled_pair(11, 0, (56, 42), 14, 8.0)
+    np.testing.assert_allclose(still[1], still[0], atol=1e-7)   # no roll: both frames the identity
+
+
+def test_matching_probe_runs_and_reports_against_the_constant_prediction(capsys):
+    from evict3r_jax.train import matching_probe
+
+    records = matching_probe.run("tiny", steps=2, batch=2, lr=1e-3, size=(56, 42), max_shift=2, degrees=8.0,
+                                 held_out_batches=1, every=1)
+    assert [r["step"] for r in records] == [0, 1, 2]
+    assert all(np.isfinite(r["held_out_rotation"]) and r["constant"] > 0 for r in records)
+    assert records[0]["image_dependence"] > 0     # random weights do look at the images
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert [json.loads(line)["step"] for line in lines] == [0, 1, 2]
+    _, target = matching_probe.probe_batch(0, 4, (56, 42), 14, 2, 8.0, held_out=True)
+    assert float(matching_probe.rotation_loss(jnp.asarray(target), jnp.asarray(target))) == 0.0
+    with pytest.raises(ValueError, match="--shift"):
+        matching_probe.run("tiny", 1, 1, 1e-3, (56, 42), 4, 8.0, 1, 1)
