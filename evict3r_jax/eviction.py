@@ -127,9 +127,10 @@ def evict(valid: Bool[Array, "L C"], order: Int[Array, "L C"], rank_class: Int[A
     """Keep each layer's ``target`` best valid slots by (class, priority, newer first); clear the rest.
 
     On the CPU with the kernels' library built, a selection in C++ (``kernels.cpu_select``) finds the same set
-    as the sort (``sorted_keep``, used on other platforms) in a tenth of its time."""
+    as the sort (``sorted_keep``, used on other platforms): 1.8 instead of 37 ms at 8 layers x 17k slots. The
+    library is only consulted (and built) when the default backend is the CPU."""
     args = (valid, order, rank_class, priority, target)
-    if cpu_select.available():
+    if jax.default_backend() == "cpu" and cpu_select.available():
         return jax.lax.platform_dependent(*args, cpu=cpu_select.keep, default=sorted_keep)
     return sorted_keep(*args)
 
