@@ -49,7 +49,8 @@ def _library_path(compiler: str) -> Path:
     version = subprocess.run([compiler, "--version"], capture_output=True, text=True, check=True).stdout
     import jaxlib
 
-    parts = [*(source.read_text() for source in SOURCES), " ".join(FLAGS), version, jaxlib.__version__, hardware.cpu_flags_line()]
+    parts = [*(source.read_text() for source in SOURCES), " ".join(FLAGS), version, jaxlib.__version__,
+             hardware.cpu_flags_line()]
     key = hashlib.sha256("\n".join(parts).encode()).hexdigest()[:16]
     root = Path(os.environ.get("EVICT3R_KERNEL_CACHE", Path.home() / ".cache" / "evict3r_jax" / "kernels"))
     return root.expanduser() / f"cpu_attention-{key}.so"
@@ -90,7 +91,7 @@ def _load() -> str | None:
                                     platform="cpu")
         jax.ffi.register_ffi_target(TARGET_SELECT, jax.ffi.pycapsule(library.Evict3rEvictSelect), platform="cpu")
     except (OSError, RuntimeError, subprocess.SubprocessError) as error:
-        logger.warning("CPU attention kernel unavailable, using the XLA blocked attention: %s", error)
+        logger.warning("CPU kernels unavailable, using the XLA forms (blocked attention, sort): %s", error)
         return str(error)
     return None
 
