@@ -57,14 +57,20 @@ def interpolate_pos_embed(pos_embed: Float[Array, "1 t d"], grid_hw: tuple[int, 
     return jnp.concatenate([cls_pe, resized], axis=1)
 
 
-def dino_forward(p: dict, cfg: DinoConfig, images: Float[Array, "n h w 3"], patch: int) -> Float[Array, "n hw d"]:
-    """DINOv2 ``x_norm_patchtokens``: [cls, patches] + pos-embed, registers inserted after cls (no pos-embed)."""
+def dino_input_tokens(p: dict, cfg: DinoConfig, images: Float[Array, "n h w 3"],
+                      patch: int) -> Float[Array, "n t d"]:
+    """What the first DINOv2 block reads: [cls, patches] + pos-embed, registers inserted after cls (no pos-embed)."""
     n, h, w, _ = images.shape
     x = patchify(p["patch_embed"]["proj"], images, patch)
     x = jnp.concatenate([jnp.broadcast_to(p["cls_token"].astype(x.dtype), (n, 1, x.shape[-1])), x], axis=1)
     x = x + interpolate_pos_embed(p["pos_embed"], (h // patch, w // patch)).astype(x.dtype)
     regs = jnp.broadcast_to(p["register_tokens"].astype(x.dtype), (n, cfg.num_register_tokens, x.shape[-1]))
-    x = jnp.concatenate([x[:, :1], regs, x[:, 1:]], axis=1)
+    return jnp.concatenate([x[:, :1], regs, x[:, 1:]], axis=1)
+
+
+def dino_forward(p: dict, cfg: DinoConfig, images: Float[Array, "n h w 3"], patch: int) -> Float[Array, "n hw d"]:
+    """DINOv2 ``x_norm_patchtokens`` of normalised images."""
+    x = dino_input_tokens(p, cfg, images, patch)
 
     def body(x, bp):
         with jax.named_scope("dino_block"):
