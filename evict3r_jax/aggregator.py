@@ -54,8 +54,13 @@ def patch_tokens(p: dict, cfg: ModelConfig, images: Float[Array, "n h w 3"]) -> 
 
 
 def with_special_tokens(p: dict, patches: Float[Array, "n q d"], is_first_frame: Array) -> Float[Array, "n p d"]:
-    """Tokens [camera, registers, patches]; ``is_first_frame`` [n] picks special index 0."""
-    special = jnp.concatenate([p["camera_token"], p["register_token"]], axis=2)[0].astype(patches.dtype)
+    """Tokens [camera, registers, patches] in float32; ``is_first_frame`` [n] picks special index 0.
+
+    The residual stream between blocks is float32 in the bf16 mode too: upstream's concatenation with the float32
+    special tokens promotes bf16 patch tokens under autocast, and every block's bf16 branch output is added to it
+    in float32 (``layers.block``)."""
+    patches = patches.astype(jnp.float32)
+    special = jnp.concatenate([p["camera_token"], p["register_token"]], axis=2)[0].astype(jnp.float32)
     special = jnp.where(is_first_frame[:, None, None], special[0][None], special[1][None])
     return jnp.concatenate([special, patches], axis=1)
 
@@ -113,21 +118,36 @@ def run_blocks(p: dict, cfg: ModelConfig, tokens: Float[Array, "b s p d"], pos: 
     return out[: len(collect)], state
 
 
-def clip_global_attention(frames: int, tokens_per_frame: int) -> GlobalAttention:
-    """Upstream's batch path: causal across frames, bidirectional within a frame."""
+# (float32 logits [b, heads, s*p, s*p] of one global layer, layer index) -> a scalar summed over the layers.
+AttentionTap = Callable[[Array, Array], Array]
+
+
+def clip_global_attention(frames: int, tokens_per_frame: int, tap: AttentionTap | None = None) -> GlobalAttention:
+    """Upstream's batch path: causal across frames, bidirectional within a frame. With ``tap``, the state is a
+    running sum of ``tap(logits, layer)`` over the global layers, read from the logits the attention computes."""
     frame_of_token = jnp.arange(frames * tokens_per_frame) // tokens_per_frame
     allowed = layers.frame_causal_allowed(frame_of_token, frame_of_token)
-    return lambda q, k, v, layer, state: (layers.attend(q, k, v, allowed), state)
+    if tap is None:
+        return lambda q, k, v, layer, state: (layers.attend(q, k, v, allowed), state)
+
+    def tapped(q, k, v, layer, total):
+        out, logits = layers.attention_and_logits(q, k, v, allowed)
+        return out, total + tap(logits, layer)
+
+    return tapped
 
 
 def aggregate_clip(p: dict, cfg: ModelConfig, images: Float[Array, "b s h w 3"],
-                   collect: Sequence[int] | None = None) -> Float[Array, "k b s p 2d"]:
-    """Clip forward of the aggregator over all frames at once (upstream ``Aggregator.forward`` without cache)."""
+                   collect: Sequence[int] | None = None, attention_tap: AttentionTap | None = None):
+    """Clip forward of the aggregator over all frames at once (upstream ``Aggregator.forward`` without cache):
+    the collected layers [k, b, s, p, 2d]; with ``attention_tap``, (those, the tap's sum over global layers)."""
     b, s, h, w, _ = images.shape
     is_first = jnp.tile(jnp.arange(s) == 0, b)
     tokens = embed_frames(p, cfg, images.reshape(b * s, h, w, 3), is_first)
     tokens = tokens.reshape(b, s, *tokens.shape[1:])
     n = tokens.shape[2]
     collect = cfg.collected_layers if collect is None else collect
-    out, _ = run_blocks(p, cfg, tokens, token_positions(cfg, h, w), clip_global_attention(s, n), None, collect)
-    return out
+    state = None if attention_tap is None else jnp.zeros((), jnp.float32)
+    out, state = run_blocks(p, cfg, tokens, token_positions(cfg, h, w), clip_global_attention(s, n, attention_tap),
+                            state, collect)
+    return out if attention_tap is None else (out, state)

@@ -37,8 +37,8 @@ class Budget:
 
     @staticmethod
     def tokens(per_layer: float) -> "Budget":
-        if per_layer <= 0:
-            raise ValueError(f"token budget must be positive, got {per_layer}")
+        if not 0 < per_layer < math.inf:  # also refuses nan
+            raise ValueError(f"token budget must be a positive finite number, got {per_layer}")
         return Budget("tokens", float(per_layer))
 
     @staticmethod

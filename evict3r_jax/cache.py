@@ -9,6 +9,7 @@ re-normalising and re-rotating every cached key at every step.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -16,7 +17,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from evict3r_jax.trees import pytree_dataclass
 
-from evict3r_jax import layers
+from evict3r_jax import hardware, layers
 from evict3r_jax.config import ModelConfig
 from evict3r_jax.eviction import EvictionState
 
@@ -146,27 +147,52 @@ def attention_block(capacity: int, key_block: int) -> int:
     return min(key_block, capacity)
 
 
+def resolve_kernel(kernel: str = "auto") -> str:
+    """The form ``kernel`` stands for on the platform being built for (``hardware.target_platform``): "auto" is
+    "flash" on GPU/TPU and "cpu" on the CPU (where the C++ kernel cannot run these operands, blocked: decided at
+    trace time), or "blocked" where the self-check turned that kernel off (``hardware.building_for``)."""
+    if kernel not in ATTENTION_KERNELS:
+        raise ValueError(f"attention kernel must be one of {ATTENTION_KERNELS}, got {kernel!r}")
+    if kernel != "auto":
+        return kernel
+    chosen = "cpu" if hardware.target_platform() == "cpu" else "flash"
+    return chosen if hardware.kernel_enabled(chosen) else "blocked"
+
+
 def cache_attention_fn(kernel: str = "auto"):
     """The attention over the cache: ``"blocked"`` (``layers.blocked_attention``, XLA ops), ``"cpu"`` (the C++
     kernel of ``kernels.cpu_attention``, built on first use), ``"flash"`` (the Pallas kernel, statistic from the
-    same kernel; interpret mode on CPU, for tests) or ``"auto"``: flash on GPU/TPU; on CPU the C++ kernel where
-    it can run this attention (f32 or bf16, its head sizes, a compiler present), else blocked. All have the same
-    contract and, in float32, give the same tokens (a bf16 cache on AMX runs bf16 arithmetic, as torch's does)."""
-    if kernel not in ATTENTION_KERNELS:
-        raise ValueError(f"attention kernel must be one of {ATTENTION_KERNELS}, got {kernel!r}")
-    if kernel == "auto" and jax.default_backend() != "cpu":
-        kernel = "flash"
-    if kernel == "blocked":
+    same kernel: Triton on GPU, Mosaic on TPU, interpret mode on CPU, for tests) or ``"auto"``
+    (``resolve_kernel``). All have the same contract and, in float32, give the same tokens (a bf16 cache on AMX
+    runs bf16 arithmetic, as torch's does)."""
+    chosen = resolve_kernel(kernel)
+    if chosen == "blocked":
         return layers.blocked_attention
-    if kernel == "flash":
-        from evict3r_jax.kernels.flash_attention import flash_attention
-
-        return flash_attention
+    if chosen == "flash":
+        return flash_for(hardware.target_platform())
     from evict3r_jax.kernels import cpu_attention
 
-    if kernel == "cpu":
-        return cpu_attention.cache_attention
-    return _cpu_attention_or_blocked
+    return cpu_attention.cache_attention if kernel == "cpu" else _cpu_attention_or_blocked
+
+
+def flash_for(platform: str):
+    """The Pallas kernel compiled for ``platform`` (interpret mode for "cpu"), with the blocked form's contract."""
+    from evict3r_jax.kernels import flash_attention as fa
+
+    if platform == "cpu":
+        return functools.partial(fa.flash_attention, interpret=True)
+    target = "tpu" if platform == "tpu" else "gpu"
+    if hardware.host_platform() == platform:
+        return functools.partial(fa.flash_attention, interpret=False, target=target)
+
+    # Built on another host (lowering only): the public entry refuses a compiled kernel on a CPU backend, where
+    # it could not run; the jitted kernel itself lowers for any platform.
+    def lowered(q, k, v, allowed, block, with_key_totals):
+        return fa._flash_attention(q, k, v, allowed, block=block, with_key_totals=bool(with_key_totals),
+                                   block_q=None, block_k=None, interpret=False, target=target, num_warps=None,
+                                   num_stages=None)
+
+    return lowered
 
 
 def _cpu_attention_or_blocked(q, k, v, allowed, block: int, with_key_totals: bool):
@@ -188,8 +214,7 @@ def layer_attention_fn(kernel: str = "auto"):
     def sliced(q, k, v, valid, layer, block, with_key_totals):
         return attention(q, from_storage(k[layer]), from_storage(v[layer]), valid[layer], block, with_key_totals)
 
-    if attention is layers.blocked_attention or kernel == "flash" or (kernel == "auto" and
-                                                                      jax.default_backend() != "cpu"):
+    if resolve_kernel(kernel) != "cpu":
         return sliced
     from evict3r_jax.kernels import cpu_attention
 

@@ -8,13 +8,16 @@
     evict3r-jax benchmark ...                       when evict3r_jax/benchmarks/streaming.py exists (its main(argv))
     evict3r-jax eval ...                            when evict3r_jax/eval/cli.py exists (its main(argv))
 
-Exit codes: 0 done; 2 bad input or options (the message names the file or option; the traceback only with
-``--log-level debug``); 130 interrupted (Ctrl-C); 1 anything else (an internal error, with its traceback).
+Exit codes (EXIT_CODES, shown by --help): 0 done; 2 bad input or options; 3 the environment failed (a full disk,
+a read-only, unwritable or vanished output folder, out of memory); 130 interrupted (Ctrl-C); 1 anything else (an
+internal error, with its traceback). For 2 and 3 the message names the file or option; the traceback only with
+``--log-level debug``.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import importlib.util
 import logging
@@ -23,7 +26,16 @@ import traceback
 from typing import Sequence
 
 PROG = "evict3r-jax"
-EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_ENVIRONMENT, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_CODES = """exit codes:
+  0    done
+  1    an internal error (a bug: the traceback is shown)
+  2    bad input or options (the message names the file or option)
+  3    the environment failed: a full disk, a read-only, unwritable or vanished output folder, out of memory
+       (one line naming the file and the cause; the frames written before it stay valid)
+  130  interrupted (Ctrl-C; the frames written before it stay valid)
+  2 and 3 show the traceback only with --log-level debug.
+"""
 LOG_LEVELS = ("debug", "info", "warning", "error")
 # Sub-commands others provide: name -> (module with main(argv) -> int | None, one-line help). Each is listed
 # and forwarded to only when its module exists, and parses its own arguments.
@@ -31,6 +43,8 @@ EXTERNAL_COMMANDS = {
     "benchmark": ("evict3r_jax.benchmarks.streaming", "streaming-step latency against upstream (see its --help)"),
     "benchmark-cache": ("evict3r_jax.benchmarks.cache", "cache memory and latency against frames, per policy "
                         "and budget, and against the official Evict3R code (see its --help)"),
+    "doctor": ("evict3r_jax.doctor", "this machine's backend, devices, versions, the attention path of each use "
+               "and a self-check of its kernels against XLA (exit 0 when all agree)"),
     "eval": ("evict3r_jax.eval.runner", "evaluate on the paper's benchmarks (see its --help)"),
     "train": ("evict3r_jax.train.cli", "train or fine-tune a preset on generated scenes; rerun to resume (see its "
               "--help)"),
@@ -104,24 +118,33 @@ def _integer(text: str) -> int:
 
 
 # Shown by `run --help`; tests/test_documented_commands.py runs every line at tiny size.
-RUN_EXAMPLES = """weights: without --checkpoint a run loads the shipped weights (preset small, 112x84), trained on
-  generated scenes only (not the released checkpoint): meaningful on scenes like the example, not on real video.
-  --random-weights, or a --preset other than small, runs RANDOM weights (seeded by --seed) and warns loudly.
+RUN_EXAMPLES = """weights: without --checkpoint a run loads the shipped weights of its preset (small_scenes, preset small,
+  112x84; with --track small_scenes_track, the same and a track head), trained on generated scenes only (not the
+  released checkpoint): meaningful on scenes like the example, not on real video. --checkpoint hf:lch01/StreamVGGT
+  downloads the released weights once (huggingface_hub's cache) and converts them once (CACHE_DIR). Only
+  --random-weights runs RANDOM weights (seeded by --seed), and warns loudly; a --preset without shipped weights
+  needs it.
 
 examples:
   evict3r-jax run --example --out out/example                     # built-in synthetic room, shipped weights
   evict3r-jax run --example --out out/random --random-weights     # the same with random weights (a baseline)
+  evict3r-jax run --example --out out/tracked --track grid:8      # tracks from the shipped track head
   evict3r-jax run frames/ --out out/scene --budget 0.3            # a budget alone evicts with evict3r
   evict3r-jax run video.mp4 --out out/video --max-frames 300   # the full cache holds at most 300 frames
   evict3r-jax run frames/ --out out/long --budget 0.3 --checkpoint-every 2   # save the state every 2 frames
   evict3r-jax run --resume out/long                               # continue a killed run where it was saved
-"""
+  evict3r-jax run frames/ --out out/scene --overwrite             # replace the earlier run in out/scene
+
+""" + EXIT_CODES
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from evict3r_jax.runner.options import number_type
+
     parser = argparse.ArgumentParser(prog=PROG, description="Memory-bounded streaming 3D reconstruction "
                                      "(StreamVGGT in JAX): frames in; depth, point cloud, trajectory and a memory "
-                                     "report out.")
+                                     "report out.", epilog=EXIT_CODES,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -141,27 +164,31 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--resume", metavar="OUT", default=None, help="continue the killed run in OUT from its last "
                      "saved state: the same input and options (leave them out, or give the saved values)")
     model = run.add_argument_group("model")
-    model.add_argument("--checkpoint", help="an orbax directory made by `convert`, or a torch .pth/.safetensors "
-                       "file (converted on the fly and cached); without one the shipped weights (preset small, "
-                       "trained on generated scenes only, not the released checkpoint)")
-    model.add_argument("--preset", help="architecture (streamvggt_1b, small, tiny, tiny_dino, tiny_track, mid; "
-                       "default: the checkpoint's; streamvggt_1b for a torch file; small, the shipped weights, "
-                       "without a checkpoint). Without a checkpoint any preset but small has RANDOM weights")
-    model.add_argument("--random-weights", action="store_true", help="RANDOM weights of --preset (default tiny), "
-                       "seeded by --seed, instead of the shipped ones: results mean nothing (a baseline, the "
-                       "plumbing); not with --checkpoint")
+    model.add_argument("--checkpoint", help="hf:lch01/StreamVGGT (the released weights; also hf:OWNER/REPO/FILE "
+                       "and @REVISION: downloaded with huggingface_hub, HF_TOKEN/HF_ENDPOINT/HF_HUB_OFFLINE honoured, "
+                       "then converted once and cached), a torch .pth/.safetensors file (converted once and "
+                       "cached) or an orbax directory made by `convert`; without one the shipped weights of "
+                       "--preset (small_scenes; small_scenes_track with --track), trained on generated scenes only, "
+                       "not the released checkpoint")
+    model.add_argument("--preset", help="architecture (streamvggt_1b, small, small_track, tiny, tiny_dino, "
+                       "tiny_track, mid; default: the checkpoint's; streamvggt_1b for a torch file or hub name; "
+                       "without a checkpoint small, or small_track with --track: the presets with shipped weights; "
+                       "any other needs --checkpoint or --random-weights)")
+    model.add_argument("--random-weights", action="store_true", help="RANDOM weights of --preset (default tiny; "
+                       "tiny_track with --track), seeded by --seed, instead of the shipped ones: results mean "
+                       "nothing (a baseline, the plumbing); not with --checkpoint")
     model.add_argument("--cache-dir", default=None, help="where converted torch checkpoints and compiled XLA "
                        "programs are cached (default ~/.cache/evict3r-jax)")
     model.add_argument("--no-compilation-cache", action="store_true", help="do not keep compiled programs in "
                        "CACHE_DIR/xla (the cache makes later runs start in seconds)")
-    model.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"), help="aggregator compute "
-                       "and KV-cache dtype (heads, norms and softmax stay float32); bfloat16 halves the cache and, "
-                       "on CPUs with AMX, runs about 1.6x faster (outputs within ~1e-2 of float32)")
+    model.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16"), help="aggregator "
+                       "compute and KV-cache dtype (heads, norms and softmax stay float32); default auto: bfloat16 "
+                       "on GPU and TPU, float32 on the CPU. bfloat16 halves the cache and, on CPUs with AMX, runs "
+                       "about 1.6x faster (outputs within ~1e-2 of float32)")
     model.add_argument("--camera-mode", default="upstream", choices=("upstream", "per_iteration"),
                        help="camera-head cache: upstream inference() (default) or one cache per refinement "
                        "iteration (equals the clip forward)")
-    model.add_argument("--seed", type=_integer, default=0, help="seed of the random weights (--random-weights, "
-                       "or a preset without shipped weights)")
+    model.add_argument("--seed", type=_integer, default=0, help="seed of the random weights (--random-weights)")
     frames = run.add_argument_group("frames")
     frames.add_argument("--mode", default="crop", choices=("crop", "pad"), help="preprocessing as upstream "
                         "(default crop)")
@@ -177,15 +204,23 @@ def build_parser() -> argparse.ArgumentParser:
                        "evict3r_official (the official code exactly), uniform, h2o, random, window, or none "
                        "(default: evict3r with a --budget, none without: keep every token)")
     cache.add_argument("--budget", default=None, help="cache budget for --policy: a fraction of the stream "
-                       "(0.3), tokens per layer (4000tok) or bytes for the whole cache (512MB, 2GiB)")
-    cache.add_argument("--temp", type=float, default=1.5, help="Evict3R allocation temperature (default 1.5)")
-    cache.add_argument("--window", type=_integer, default=0, help="recent frames never evicted (default 0)")
-    cache.add_argument("--headroom", type=float, default=1.5, help="static capacity over the average per-layer "
-                       "budget (default 1.5)")
+                       "(0.3), tokens per layer (4000tok) or bytes for the whole cache (512MB, 2GiB); auto: the "
+                       "largest budget whose compiled step (parameters, cache, temporaries) fits --memory, by "
+                       "default the device's free memory less 10%%")
+    cache.add_argument("--memory", metavar="SIZE", default=None, help="the device memory the whole run may use "
+                       "(20GB, 16GiB): picks the largest eviction budget that fits beside the parameters and the "
+                       "step's temporaries, from XLA's memory analysis of the compiled step (implies --budget auto)")
+    cache.add_argument("--temp", type=number_type(float, above=0), default=1.5, help="Evict3R allocation "
+                       "temperature, > 0 (default 1.5)")
+    cache.add_argument("--window", type=number_type(int, minimum=0), default=0, help="recent frames never evicted "
+                       "(default 0)")
+    cache.add_argument("--headroom", type=number_type(float, minimum=1), default=1.5, help="static capacity over "
+                       "the average per-layer budget, >= 1 (default 1.5)")
     cache.add_argument("--camera-capacity-frames", type=_integer, default=None, help="camera-head cache "
                        "capacity in frames (default: --capacity-frames); past it the oldest frame but the first "
                        "is dropped")
-    tracking = run.add_argument_group("point tracking (a model with the track head, e.g. --preset tiny_track)")
+    tracking = run.add_argument_group("point tracking (a model with the track head: without --checkpoint the "
+                                      "shipped small_scenes_track)")
     tracking.add_argument("--track", metavar="grid:N|POINTS.txt", default=None, help="track query points of "
                           "frame 0: an N x N grid, or a file of 'x y' per line (pixels of the preprocessed "
                           "frame); writes track/track_vis/track_conf per frame, tracks.npz and tracks.png")
@@ -193,12 +228,14 @@ def build_parser() -> argparse.ArgumentParser:
                           "frame tracked against the query frame (default); upstream: upstream inference()'s "
                           "parity mode (tracks never move)")
     outputs = run.add_argument_group("outputs")
-    outputs.add_argument("--conf-percentile", type=float, default=None, help="point cloud: keep points whose "
+    outputs.add_argument("--conf-percentile", type=number_type(float, minimum=0, maximum=100), default=None, help="point cloud: keep points whose "
                          "confidence is above this percentile (default 50 unless --conf-threshold is given)")
-    outputs.add_argument("--conf-threshold", type=float, default=None, help="point cloud: keep points with "
+    outputs.add_argument("--conf-threshold", type=number_type(float), default=None, help="point cloud: keep points with "
                          "confidence >= this (with --conf-percentile, the stricter wins)")
     outputs.add_argument("--max-points", type=_integer, default=4_000_000, help="at most this many points "
                          "in points.ply (default 4,000,000)")
+    outputs.add_argument("--overwrite", action="store_true", help="replace the outputs of an earlier run in OUT "
+                         "(without it a folder holding another run's outputs is refused; --resume continues one)")
     outputs.add_argument("--glb", action="store_true", help="also write scene.glb with camera frusta (needs trimesh)")
     outputs.add_argument("--rerun", metavar="FILE.rrd", default=None, help="log every frame as it is produced to "
                          "a Rerun recording (open it with `rerun FILE.rrd`; needs evict3r-jax[viewer])")
@@ -232,10 +269,14 @@ CONVERT_DESCRIPTION = ("Convert a torch StreamVGGT checkpoint (.pth/.pt/.safeten
 
 
 def add_convert_arguments(parser: argparse.ArgumentParser):
-    parser.add_argument("source", metavar="IN", help="torch checkpoint (.pth/.pt/.safetensors)")
+    parser.add_argument("source", metavar="IN", help="torch checkpoint (.pth/.pt/.safetensors), or a hub name: "
+                        "hf:lch01/StreamVGGT (the released checkpoints.pth), hf:OWNER/REPO/FILE, @REVISION "
+                        "(downloaded into huggingface_hub's cache first)")
     parser.add_argument("destination", metavar="OUT", help="output orbax checkpoint directory")
     parser.add_argument("--preset", default="streamvggt_1b", help="architecture of the checkpoint "
                         "(default streamvggt_1b, the released lch01/StreamVGGT checkpoints.pth)")
+    parser.add_argument("--overwrite", action="store_true", help="replace the checkpoint in OUT (without it a "
+                        "folder that is not empty is refused)")
     _add_logging_options(parser, quiet=False)
 
 
@@ -315,6 +356,8 @@ def _cmd_run_streams(args, parser, argv: Sequence[str], runner, progress: bool, 
     if args.resume is not None:
         if args.example or (args.out is not None and args.out != args.resume):
             parser.error("--resume OUT continues the run in OUT: give no --example, and no other --out")
+        if args.overwrite:
+            parser.error("--resume OUT continues the run in OUT, --overwrite replaces it: give one of them")
         explicit = explicit_run_options(argv)
         given = {name: value for name, value in _run_options(args).items() if name in explicit}
         summary = runner.resume_stream(args.resume, input=args.input, progress=progress,
@@ -325,7 +368,8 @@ def _cmd_run_streams(args, parser, argv: Sequence[str], runner, progress: bool, 
         parser.error("give INPUT or --example (one of them)")
     if args.out is None:
         parser.error("the following arguments are required: --out")
-    options = dict(_run_options(args), progress=progress, checkpoint_every=args.checkpoint_every, on_frame=live)
+    options = dict(_run_options(args), progress=progress, checkpoint_every=args.checkpoint_every, on_frame=live,
+                   overwrite=args.overwrite)
     if options["size"] is None:  # run_example picks the example's size; any other input: upstream's 518
         if args.example:
             del options["size"]
@@ -404,7 +448,9 @@ def _cmd_view(args) -> int:
 
 def _cmd_convert(args) -> int:
     from evict3r_jax import runner
+    from weights_convert.checkpoint import claim_destination
 
+    claim_destination(args.destination, overwrite=args.overwrite)
     report = runner.convert_checkpoint(args.source, args.destination, preset=args.preset)
     print(f"converted {args.source} -> {args.destination} (preset {args.preset})\n{runner.describe_report(report)}",
           flush=True)
@@ -432,12 +478,45 @@ def _fail(message: str, error: BaseException | None, debug: bool, code: int) -> 
     return code
 
 
+# What a user can do about an environment error, by errno.
+ENVIRONMENT_HINTS = {errno.ENOSPC: "free some space or choose another --out", errno.EDQUOT: "free some space",
+                     errno.EROFS: "choose a writable --out", errno.EACCES: "choose a folder you can write",
+                     errno.EPERM: "choose a folder you can write"}
+
+
+def _environment_problem(error: BaseException) -> str:
+    """One line: the file and the cause (``[Errno 28] No space left on device: 'x'`` becomes readable)."""
+    if not isinstance(error, OSError):
+        return f"out of memory: {error}" if str(error) else "out of memory"
+    cause = error.strerror or str(error)
+    hint = ENVIRONMENT_HINTS.get(error.errno)
+    where = f"{error.filename}" + (f" -> {error.filename2}" if error.filename2 else "")
+    return (f"{where}: " if error.filename else "") + cause + (f" ({hint})" if hint else "")
+
+
+# The files made from all frames at the end (the summary's "outputs" keys), as the last line names them.
+FINAL_OUTPUTS = (("trajectory_tum", "trajectory"), ("points_ply", "point cloud"), ("summary", "summary"))
+
+
+def _and(names: list[str]) -> str:
+    return ", ".join(names[:-1]) + " and " + names[-1] if len(names) > 1 else "".join(names)
+
+
 def _partial_note(error: BaseException) -> str:
     summary = getattr(error, "summary", None)
     if not isinstance(summary, dict):
         return ""
-    note = (f"\n  stopped at frame {summary.get('stopped_at')}; the {summary.get('frames', 0)} frames before it and "
-            f"the trajectory, point cloud and summary for them are in {summary.get('out_dir')}")
+    outputs = summary.get("outputs") or {}
+    if not outputs:  # the output folder itself is gone
+        return f"\n  stopped at frame {summary.get('stopped_at')}; nothing more was written"
+    kept = [name for key, name in FINAL_OUTPUTS if key in outputs]
+    n = summary.get("frames", 0)
+    note = (f"\n  stopped at frame {summary.get('stopped_at')}; "
+            + ("the frame before it" if n == 1 else f"the {n} frames before it")
+            + (f" and their {_and(kept)}" if kept else "") + (" is" if n == 1 and not kept else " are")
+            + f" in {summary.get('out_dir')}")
+    if len(kept) < len(FINAL_OUTPUTS):
+        note += f" (not written: {_and([name for key, name in FINAL_OUTPUTS if key not in outputs])})"
     if summary.get("resume"):
         note += (f"\n  the state after frame {summary['resume']['frames']} is saved: continue with "
                  f"`{summary['resume']['command']}`")
@@ -468,6 +547,8 @@ def run_command(args, parser, argv: Sequence[str] = ()) -> int:
             return _fail(f"{error}{_partial_note(error)}", error, debug, EXIT_USAGE)
         except FileNotFoundError as error:
             return _fail(str(error), error, debug, EXIT_USAGE)
+        except (OSError, MemoryError) as error:  # the disk, the folder or the memory, not the program
+            return _fail(f"{_environment_problem(error)}{_partial_note(error)}", error, debug, EXIT_ENVIRONMENT)
         except Exception as error:  # noqa: BLE001 - an internal error: show everything
             traceback.print_exception(error, file=sys.stderr)
             return _fail(f"{type(error).__name__}: {error}{_partial_note(error)}", None, debug, EXIT_ERROR)

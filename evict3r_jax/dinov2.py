@@ -61,7 +61,8 @@ def dino_input_tokens(p: dict, cfg: DinoConfig, images: Float[Array, "n h w 3"],
                       patch: int) -> Float[Array, "n t d"]:
     """What the first DINOv2 block reads: [cls, patches] + pos-embed, registers inserted after cls (no pos-embed)."""
     n, h, w, _ = images.shape
-    x = patchify(p["patch_embed"]["proj"], images, patch)
+    # float32 tokens from a bf16 patch conv too: upstream's concatenation with the float32 cls token promotes.
+    x = patchify(p["patch_embed"]["proj"], images, patch).astype(jnp.float32)
     x = jnp.concatenate([jnp.broadcast_to(p["cls_token"].astype(x.dtype), (n, 1, x.shape[-1])), x], axis=1)
     x = x + interpolate_pos_embed(p["pos_embed"], (h // patch, w // patch)).astype(x.dtype)
     regs = jnp.broadcast_to(p["register_tokens"].astype(x.dtype), (n, cfg.num_register_tokens, x.shape[-1]))

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from evict3r_jax import hardware
 from evict3r_jax.kernels import cpu_select
 from evict3r_jax.trees import pytree_dataclass
 
@@ -128,9 +129,10 @@ def evict(valid: Bool[Array, "L C"], order: Int[Array, "L C"], rank_class: Int[A
 
     On the CPU with the kernels' library built, a selection in C++ (``kernels.cpu_select``) finds the same set
     as the sort (``sorted_keep``, used on other platforms): 1.8 instead of 37 ms at 8 layers x 17k slots. The
-    library is only consulted (and built) when the default backend is the CPU."""
+    library is only consulted (and built) when the step is built for the CPU (``hardware.target_platform``)."""
     args = (valid, order, rank_class, priority, target)
-    if jax.default_backend() == "cpu" and cpu_select.available():
+    if (hardware.target_platform() == "cpu" and hardware.kernel_enabled("cpu")
+            and cpu_select.available()):
         return jax.lax.platform_dependent(*args, cpu=cpu_select.keep, default=sorted_keep)
     return sorted_keep(*args)
 

@@ -79,12 +79,15 @@ def linear(p: dict, x: Float[Array, "... i"]) -> Float[Array, "... o"]:
     kernel = p["kernel"]
     if kernel.dtype == jnp.float32:
         return jnp.einsum("...i,io->...o", x.astype(kernel.dtype), kernel) + p["bias"]
-    xb = x.astype(kernel.dtype)
-    if hardware.fast_bf16_matmul():
-        y = jnp.einsum("...i,io->...o", xb, kernel, preferred_element_type=jnp.float32)
-    else:
-        y = jnp.einsum("...i,io->...o", xb.astype(jnp.float32), kernel.astype(jnp.float32))
+    y = einsum_f32("...i,io->...o", x.astype(kernel.dtype), kernel)
     return (y + p["bias"].astype(jnp.float32)).astype(kernel.dtype)
+
+
+def einsum_f32(spec: str, a: Array, b: Array) -> Array:
+    """A float32 einsum of (possibly bf16) operands: bf16 products accumulated in float32 (``linear``)."""
+    if a.dtype == b.dtype == jnp.float32 or hardware.fast_bf16_matmul():
+        return jnp.einsum(spec, a, b, preferred_element_type=jnp.float32)
+    return jnp.einsum(spec, a.astype(jnp.float32), b.astype(jnp.float32))
 
 
 def layer_norm(p: dict | None, x: Float[Array, "... d"], eps: float) -> Float[Array, "... d"]:
@@ -127,47 +130,81 @@ def rope_2d(x: Float[Array, "... n d"], pos: Int[Array, "n 2"], base: float) -> 
 
 def project_qkv(p: dict, x: Float[Array, "... n d"], num_heads: int, pos: Int[Array, "n 2"] | None,
                 rope_base: float | None):
-    """q, k, v as [..., heads, n, head_dim]; q/k after qk-norm (if present) and then RoPE, as upstream."""
+    """q, k, v as [..., heads, n, head_dim]; q/k after qk-norm (if present) and then RoPE, as upstream.
+
+    In the bf16 mode (a bf16 ``qkv`` kernel) q and k are normalised and rotated in float32 and then rounded to
+    bf16 with v, as CUDA autocast runs them (layer_norm on its float32 list, the attention on its bf16 one).
+    """
     *lead, n, d = x.shape
     qkv = linear(p["qkv"], x).reshape(*lead, n, 3, num_heads, d // num_heads)
     qkv = jnp.moveaxis(qkv, (-3, -2), (0, -3))  # [3, ..., heads, n, head_dim]
     q, k, v = qkv[0], qkv[1], qkv[2]
     if "q_norm" in p:
-        q = layer_norm(p["q_norm"], q, 1e-5).astype(x.dtype)
-        k = layer_norm(p["k_norm"], k, 1e-5).astype(x.dtype)
+        q, k = layer_norm(p["q_norm"], q, 1e-5), layer_norm(p["k_norm"], k, 1e-5)
     if pos is not None:
         q, k = rope_2d(q, pos, rope_base), rope_2d(k, pos, rope_base)
-    return q, k, v
+    return q.astype(v.dtype), k.astype(v.dtype), v
+
+
+def attention_logits(q: Float[Array, "... h m d"], k: Float[Array, "... h c d"],
+                     allowed: Array | None) -> Float[Array, "... h m c"]:
+    """q k^T / sqrt(d) in float32; ``allowed`` broadcasts to [..., m, c] (False = masked: MASK_VALUE)."""
+    logits = einsum_f32("...md,...cd->...mc", q, k) * (q.shape[-1] ** -0.5)
+    if allowed is not None:
+        logits = jnp.where(allowed, logits, MASK_VALUE)
+    return logits
 
 
 def attention_weights(q: Float[Array, "... h m d"], k: Float[Array, "... h c d"],
                       allowed: Array | None) -> Float[Array, "... h m c"]:
     """Softmax(q k^T / sqrt(d)) in float32; ``allowed`` broadcasts to [..., m, c] (False = masked)."""
-    logits = jnp.einsum("...md,...cd->...mc", q, k).astype(jnp.float32) * (q.shape[-1] ** -0.5)
-    if allowed is not None:
-        logits = jnp.where(allowed, logits, MASK_VALUE)
-    return jax.nn.softmax(logits, axis=-1)
+    return jax.nn.softmax(attention_logits(q, k, allowed), axis=-1)
 
 
 def attend(q, k, v, allowed=None) -> Float[Array, "... h m d"]:
     """Softmax attention with the [..., m, c] scores materialised (short key axes: frames, DINO, camera).
 
-    An unmasked call goes, on GPU, to ``jax.nn.dot_product_attention`` (cuDNN's fused kernel where the dtype
-    allows) and, on CPU, to the C++ kernel of ``kernels.cpu_attention`` where it can run (f32 or bf16, its head
-    sizes, a compiler present). Otherwise the einsum/softmax form, which XLA fuses; on CPU it measured faster than
-    dot_product_attention's XLA lowering (22 vs 57 ms for 6 heads x 1041 tokens on one core).
+    An unmasked call takes the form ``unmasked_kernel`` picks for the platform being built for: on GPU
+    ``jax.nn.dot_product_attention`` (cuDNN's fused kernel where it applies), on CPU the C++ kernel of
+    ``kernels.cpu_attention`` where it can run (f32 or bf16, its head sizes, a compiler present). Otherwise the
+    einsum/softmax form, which XLA fuses; on CPU it measured faster than dot_product_attention's XLA lowering
+    (22 vs 57 ms for 6 heads x 1041 tokens on one core).
     """
     if allowed is None and q.ndim >= 3:
-        if jax.default_backend() == "gpu":
-            return fused_attention(q, k, v)
-        if jax.default_backend() == "cpu" and _cpu_kernel_fits(q, k, v):
+        kernel = unmasked_kernel(q, k, v)
+        if kernel in ("cudnn", "xla"):
+            return fused_attention(q, k, v, implementation=kernel if kernel == "cudnn" else None)
+        if kernel == "cpu":
             return _cpu_kernel_attention(q, k, v)  # bf16 operands too (AMX tiles where the CPU has them)
     return _materialised_attention(q, k, v, allowed)
 
 
+def unmasked_kernel(q, k, v) -> str:
+    """The form of an unmasked ``attend`` on ``hardware.target_platform()``: "cudnn" (CUDA, bf16/fp16, a head dim
+    that is a multiple of 8 up to 128, cuDNN present, not turned off by the self-check), "xla"
+    (dot_product_attention's XLA form: other GPU cases), "cpu" (the C++ kernel, where it can run) or "einsum"."""
+    platform = hardware.target_platform()
+    d = q.shape[-1]
+    if hardware.is_gpu(platform):
+        cudnn_fits = (q.dtype in (jnp.bfloat16, jnp.float16) and k.dtype == v.dtype == q.dtype and d % 8 == 0
+                      and d <= 128 and v.shape[-1] == d)
+        usable = platform == "cuda" and hardware.kernel_enabled("cudnn") and hardware.cudnn_version() is not None
+        return "cudnn" if cudnn_fits and usable else "xla"
+    if platform == "cpu" and hardware.kernel_enabled("cpu") and _cpu_kernel_fits(q, k, v):
+        return "cpu"
+    return "einsum"
+
+
 def _materialised_attention(q, k, v, allowed=None):
-    w = attention_weights(q, k, allowed).astype(v.dtype)
-    return jnp.einsum("...mc,...cd->...md", w, v)
+    return attention_and_logits(q, k, v, allowed)[0]
+
+
+def attention_and_logits(q, k, v, allowed=None):
+    """The materialised attention and its float32 logits [..., h, m, c]: a loss on the attention
+    (``train.correspondence``) reads the logits the forward computes anyway, with no second q k^T."""
+    logits = attention_logits(q, k, allowed)
+    w = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+    return einsum_f32("...mc,...cd->...md", w, v).astype(q.dtype), logits
 
 
 def _cpu_kernel_fits(q, k, v) -> bool:
@@ -199,10 +236,12 @@ _cpu_kernel_attention.defvjp(_cpu_kernel_fwd, _cpu_kernel_bwd)
 
 
 def fused_attention(q: Float[Array, "... h m d"], k: Float[Array, "... h c d"],
-                    v: Float[Array, "... h c d"]) -> Float[Array, "... h m d"]:
-    """Unmasked softmax attention through ``jax.nn.dot_product_attention`` (its [batch, n, heads, d] layout)."""
+                    v: Float[Array, "... h c d"], implementation: str | None = None) -> Float[Array, "... h m d"]:
+    """Unmasked softmax attention through ``jax.nn.dot_product_attention`` (its [batch, n, heads, d] layout);
+    ``implementation="cudnn"`` for cuDNN's fused kernel (None is its XLA form)."""
     to_bnhd = lambda x: jnp.swapaxes(x.reshape(-1, *x.shape[-3:]), 1, 2)  # noqa: E731
-    o = jax.nn.dot_product_attention(to_bnhd(q), to_bnhd(k), to_bnhd(v).astype(q.dtype))
+    o = jax.nn.dot_product_attention(to_bnhd(q), to_bnhd(k), to_bnhd(v).astype(q.dtype),
+                                     implementation=implementation)
     return jnp.swapaxes(o, 1, 2).reshape(*q.shape[:-1], v.shape[-1])
 
 
@@ -231,6 +270,13 @@ def block(p: dict, x: Float[Array, "... n d"], *, num_heads: int, eps: float, co
 def frame_causal_allowed(frame_of_query: Int[Array, "m"], frame_of_key: Int[Array, "c"]) -> Array:
     """Upstream's clip mask: a query may see keys of its own and earlier frames."""
     return frame_of_key[None, :] <= frame_of_query[:, None]
+
+
+def matmul_precision(dtype) -> jax.lax.Precision:
+    """The dots' precision of the cache attention, ``blocked_attention`` and the Pallas kernel alike, on every
+    backend: HIGHEST for float32 (IEEE products: no TF32 on GPU, no one-pass bf16 on TPU; the parity mode),
+    DEFAULT for 16-bit inputs (their products are exact in the float32 accumulator both use)."""
+    return jax.lax.Precision.HIGHEST if jnp.dtype(dtype) == jnp.float32 else jax.lax.Precision.DEFAULT
 
 
 def blocked_attention(q: Float[Array, "h m d"], k: Float[Array, "h c d"], v: Float[Array, "h c d"],
@@ -279,12 +325,14 @@ def _blocked_attention_impl(q, k, v, allowed, *, block: int, with_key_totals: bo
     ab = allowed.reshape(nb, block)
     # The 1/sqrt(d) scale is applied to q once ([h, m, d]) rather than to every block of logits ([h, m, block]).
     qs = q * jnp.asarray(d ** -0.5, q.dtype)
+    precision = matmul_precision(q.dtype)
 
     def key_block(x, i):  # a view of block i of [h, c, d]: no transposed copy of the whole cache
         return jax.lax.dynamic_slice_in_dim(x, i * block, block, axis=1)
 
     def logits(i, ablk):
-        s = jnp.einsum("hmd,hcd->hmc", qs, key_block(k, i)).astype(jnp.float32)
+        s = jnp.einsum("hmd,hcd->hmc", qs, key_block(k, i), precision=precision,
+                       preferred_element_type=jnp.float32)
         return jnp.where(ablk[None, None, :], s, MASK_VALUE)
 
     def online_update(carry, i, ablk):
@@ -295,7 +343,8 @@ def _blocked_attention_impl(q, k, v, allowed, *, block: int, with_key_totals: bo
         corr = jnp.exp(mx - mx_new)
         denom = denom * corr + p.sum(-1)
         vblk = key_block(v, i)
-        acc = acc * corr[..., None] + jnp.einsum("hmc,hcd->hmd", p.astype(vblk.dtype), vblk).astype(jnp.float32)
+        acc = acc * corr[..., None] + jnp.einsum("hmc,hcd->hmd", p.astype(vblk.dtype), vblk, precision=precision,
+                                                 preferred_element_type=jnp.float32)
         return mx_new, denom, acc
 
     def online(carry, xs):

@@ -9,7 +9,6 @@ The streaming step (``stream.step``) runs the same blocks and heads over a KV ca
 
 from __future__ import annotations
 
-import functools
 from typing import Sequence
 
 import jax
@@ -139,9 +138,9 @@ def camera_outputs(pose_enc: Float[Array, "... 9"], image_hw: tuple[int, int]) -
     return dict(pose_enc=pose_enc, extrinsic=extrinsic, intrinsic=intrinsic)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "collect"))
-def forward(params: dict, images: Float[Array, "b s h w 3"], query_points: Float[Array, "b q 2"] | None = None,
-            *, cfg: ModelConfig, collect: tuple[int, ...] | None = None) -> dict:
+def clip_forward(params: dict, images: Float[Array, "b s h w 3"], query_points: Float[Array, "b q 2"] | None = None,
+                 *, cfg: ModelConfig, collect: tuple[int, ...] | None = None,
+                 attention_tap: aggregator.AttentionTap | None = None) -> dict:
     """Clip forward (upstream ``StreamVGGT.forward``). Outputs have leading [b, s] axes:
 
     depth [h, w], depth_conf [h, w], world_points [h, w, 3], world_points_conf [h, w], pose_enc [9],
@@ -149,12 +148,17 @@ def forward(params: dict, images: Float[Array, "b s h w 3"], query_points: Float
     ``layers`` [len(collect), b, s, p, 2*embed] (the aggregator outputs of the collected layers).
     With ``query_points`` (pixel x, y in frame 0; needs cfg.with_track_head): ``track`` [b, s, q, 2],
     ``track_vis`` and ``track_conf`` [b, s, q], ``track_iterations`` [iters, b, s, q, 2].
+    With ``attention_tap`` (``aggregator.aggregate_clip``; un-jitted callers such as a train step, whose tap
+    closes over traced targets): ``attention_tap`` [], its sum over the global layers.
     """
     b, s, h, w, _ = images.shape
     collect = cfg.collected_layers if collect is None else tuple(collect)
     if not set(cfg.collected_layers) <= set(collect):
         raise ValueError(f"collect={collect} must include the layers the heads read: {cfg.collected_layers}")
-    layer_out = aggregator.aggregate_clip(params["aggregator"], cfg, images, collect)
+    layer_out = aggregator.aggregate_clip(params["aggregator"], cfg, images, collect, attention_tap)
+    tapped = {}
+    if attention_tap is not None:
+        layer_out, tapped = layer_out[0], {"attention_tap": layer_out[1]}
     last = layer_out[collect.index(cfg.depth - 1)].astype(jnp.float32)
     encs, _ = camera.camera_head(params["camera_head"], cfg, last, camera.clip_trunk_attention(s), None)
     flat = layer_out.reshape(len(collect), b * s, *layer_out.shape[3:])
@@ -166,4 +170,7 @@ def forward(params: dict, images: Float[Array, "b s h w 3"], query_points: Float
         tracks = track.track_head(params["track_head"], cfg, track.level_tokens_from(flat, collect, cfg), (h, w),
                                   jnp.asarray(query_points, jnp.float32), b)
     return {**dense, **camera_outputs(encs[-1], (h, w)), "pose_enc_iterations": encs, "layers": layer_out,
-            **tracks}
+            **tracks, **tapped}
+
+
+forward = jax.jit(clip_forward, static_argnames=("cfg", "collect", "attention_tap"))

@@ -26,6 +26,7 @@ DEFAULT_NAME = "small_scenes"
 PARAMS_FILE = "params.npz"
 INFO_FILE = "info.json"
 TRAINED_ON = "trained on generated scenes only"
+RELEASED_CHECKPOINT = "hf:lch01/StreamVGGT"   # the released StreamVGGT weights (checkpoints.pth), by hub name
 
 
 def _path_name(path) -> str:
@@ -103,6 +104,67 @@ def load_pretrained(name: str = DEFAULT_NAME) -> tuple[config.ModelConfig, dict]
     track_head = _tree_from_npz(folder / PARAMS_FILE, model.abstract_params(cfg)["track_head"],
                                 f"the track head of preset {info['preset']}", prefix="track_head/")
     return cfg, {**base, "track_head": track_head}
+
+
+def shipped_names() -> dict[str, str]:
+    """{preset: the shipped weights of that preset}: ``{"small": "small_scenes", "small_track": "small_scenes_track"}``."""
+    found = {}
+    for folder in sorted(WEIGHTS_DIR.iterdir()):
+        if (folder / PARAMS_FILE).exists() and (folder / INFO_FILE).exists():
+            found.setdefault(pretrained_info(folder.name)["preset"], folder.name)
+    return found
+
+
+def shipped_for(preset: str) -> str | None:
+    """The shipped weights of ``preset``, or None when there are none."""
+    return shipped_names().get(preset)
+
+
+def load(source: str | os.PathLike = DEFAULT_NAME, preset: str | None = None,
+         cache_dir: str | os.PathLike | None = None) -> tuple[config.ModelConfig, dict]:
+    """(cfg, params) from any source of weights:
+
+        pretrained.load()                          # the shipped small_scenes (preset small)
+        pretrained.load("small_scenes_track")      # shipped weights by name
+        pretrained.load("hf:lch01/StreamVGGT")     # the released checkpoint, downloaded and converted once
+        pretrained.load("checkpoints.pth")         # a torch file, converted once
+        pretrained.load("ckpt/streamvggt_1b")      # an orbax directory of `evict3r-jax convert`
+        pretrained.load("params.npz", "small")     # an npz of save_params_npz, of ``preset``
+
+    A hub name (``hf:OWNER/REPO[/FILE][@REVISION]``, FILE default checkpoints.pth) comes through huggingface_hub's
+    cache; torch files are converted onto ``preset`` (default streamvggt_1b) and the conversion kept under
+    ``cache_dir`` (default ~/.cache/evict3r-jax), keyed by the file's content for a hub file, so the second call
+    neither downloads nor converts. Problems are a ``weights_convert.ConversionError`` (a ``ValueError``) naming
+    the file."""
+    from weights_convert import hub
+    from weights_convert.cache import DEFAULT_CACHE_DIR, load_converted
+
+    content_key = None
+    if hub.is_hub_spec(source):
+        fetched = hub.download(hub.parse_hub_spec(source))
+        source, content_key = fetched.path, fetched.content_key
+    elif isinstance(source, str) and (WEIGHTS_DIR / source / PARAMS_FILE).exists():
+        return load_pretrained(source)
+    path = Path(source).expanduser()
+    if not path.exists():
+        raise FileNotFoundError(f"no weights {source}: neither shipped weights ({', '.join(shipped_names().values())}), "
+                                "a hub name (hf:OWNER/REPO), nor a file or directory")
+    if path.suffix == ".npz":
+        if preset is None:
+            raise ValueError(f"{path}: an npz holds no config; name its preset")
+        cfg = config.preset(preset)
+        return cfg, load_params_npz(path, cfg)
+    if path.is_dir():
+        from weights_convert.checkpoint import load_checkpoint
+
+        params, cfg = load_checkpoint(path)
+        if preset is not None and config.preset(preset) != cfg:
+            raise ValueError(f"{path} holds another architecture than preset {preset}")
+        return cfg, params
+    name = preset or "streamvggt_1b"
+    converted = load_converted(path, config.preset(name), name,
+                               DEFAULT_CACHE_DIR if cache_dir is None else cache_dir, content_key)
+    return converted.cfg, converted.params
 
 
 def image_size(name: str = DEFAULT_NAME) -> tuple[int, int]:

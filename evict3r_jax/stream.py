@@ -119,7 +119,8 @@ def step(params: dict, state: cache.StreamState, frame: Float[Array, "h w 3"], *
     target and clipped tokens, overflow (a frame that did not fit: policy "none" past its capacity), and the
     camera cache's occupancy and dropped frame. With ``collect`` (layer indices, a superset of what the heads
     read), ``layers`` [len(collect), p, 2*embed] carries those aggregator outputs, for parity checks.
-    ``attention`` picks the cache attention (``cache.cache_attention_fn``: the Pallas kernel on GPU/TPU).
+    ``attention`` picks the cache attention (``cache.cache_attention_fn``: the Pallas kernel on GPU/TPU), for
+    the platform being built for (``hardware.building_for``; ``make_step``'s ``platform``).
     ``patches``: the frame's ``aggregator.patch_tokens`` where the caller computed them already (a sweep does
     once for all its members); else they are computed here.
     """
@@ -131,8 +132,8 @@ def step(params: dict, state: cache.StreamState, frame: Float[Array, "h w 3"], *
     t = state.step
     p_agg = params["aggregator"]
     if patches is None:
-        patches = aggregator.patch_tokens(p_agg, cfg, frame[None].astype(state.kv.dtype))
-    tokens = aggregator.with_special_tokens(p_agg, patches.astype(state.kv.dtype), (t == 0)[None])
+        patches = aggregator.patch_tokens(p_agg, cfg, frame[None])
+    tokens = aggregator.with_special_tokens(p_agg, patches, (t == 0)[None])
     n = tokens.shape[1]
     free_before = (~state.kv.valid).sum(-1)
     debug_layers = collect is not None
@@ -171,11 +172,53 @@ def step(params: dict, state: cache.StreamState, frame: Float[Array, "h w 3"], *
 
 
 def make_step(cfg: ModelConfig, *, policy: str = "none", camera_mode: str = "upstream",
-              key_block: int = DEFAULT_KEY_BLOCK, collect: tuple[int, ...] | None = None, attention: str = "auto"):
-    """The jitted step for a config and policy, with the state donated (updated in place)."""
+              key_block: int = DEFAULT_KEY_BLOCK, collect: tuple[int, ...] | None = None, attention: str = "auto",
+              platform: str | None = None):
+    """The jitted step for a config and policy, with the state donated (updated in place).
+
+    ``platform`` ("cpu", "cuda", "rocm" or "tpu"; None: the host's) is what every kernel is chosen for, whatever
+    the host: a step made for "cuda" here lowers to the Triton and cuDNN calls a GPU would compile
+    (``step_fn.trace(params, state, frame).lower(lowering_platforms=("cuda",))``). With ``attention="auto"`` on
+    the host's own platform, a kernel that fails its self-check (``doctor.failed_kernels``) is replaced by its
+    XLA form, with one warning naming the reason. The call that compiles is followed by
+    ``hardware.release_free_heap``, so a caller of the step keeps the tool's memory bound.
+    """
+    platform = hardware.check_platform(platform or hardware.host_platform())
+    disabled = frozenset()
+    if attention == "auto" and platform == hardware.host_platform():
+        from evict3r_jax import doctor
+
+        disabled = doctor.failed_kernels()
     fn = functools.partial(step, cfg=cfg, policy=policy, camera_mode=camera_mode, key_block=key_block,
                            collect=collect, attention=attention)
-    return jax.jit(fn, donate_argnums=(1,))
+
+    def built_for_platform(params, state, frame):
+        with hardware.building_for(platform, disabled):
+            return fn(params, state, frame)
+
+    return ReleasingStep(jax.jit(built_for_platform, donate_argnums=(1,)))
+
+
+class ReleasingStep:
+    """A jitted step that gives the compiler's freed heap back to the OS after each call that compiled
+    (``hardware.release_free_heap``: the compile, not the stream, is otherwise the process's peak). Everything
+    else (``lower``, ``trace``, ``_cache_size``) is the jitted function's."""
+
+    def __init__(self, jitted):
+        self._jitted = jitted
+        self._compiled = 0
+
+    def __call__(self, *args):
+        result = self._jitted(*args)
+        compiled = self._jitted._cache_size()
+        if compiled != self._compiled:
+            self._compiled = compiled
+            jax.block_until_ready(result)
+            hardware.release_free_heap()
+        return result
+
+    def __getattr__(self, name):
+        return getattr(self._jitted, name)
 
 
 def run_stream(params: dict, cfg: ModelConfig, frames: Iterable[Array], capacity_frames: int | None = None,
@@ -196,8 +239,5 @@ def run_stream(params: dict, cfg: ModelConfig, frames: Iterable[Array], capacity
         if policy == "none" and (i + 1) * cfg.tokens_per_frame(*size[:2]) > state.kv.valid.shape[1]:
             raise ValueError(f"frame {i}: the KV cache holds {state.kv.valid.shape[1]} tokens per layer and "
                              f"policy 'none' evicts nothing")
-        out, state = step_fn(params, state, frame)
-        if i == 0:  # the first call compiled the step: its freed memory back to the OS (hardware.release_free_heap)
-            jax.block_until_ready(out)
-            hardware.release_free_heap()
+        out, state = step_fn(params, state, frame)  # the compiling call releases the compiler's heap itself
         yield out

@@ -93,11 +93,6 @@ def init_sweep(cfg: ModelConfig, image_hw: tuple[int, int], policy: str, budgets
                                     capacity_tokens=capacity, **options) for b, t in zip(budgets, temps)])
 
 
-def _member_dtype(states):
-    first = states[0] if is_members(states) else states
-    return first.kv.dtype
-
-
 def _advance(cfg: ModelConfig, policy: str, camera_mode: str, independent_frames: bool):
     """(params, states, frame or frames, patches or None) -> (outputs with a leading member axis, states), for
     either layout; ``patches`` are the shared frame's ``aggregator.patch_tokens`` (None with independent frames)."""
@@ -116,8 +111,8 @@ def _advance(cfg: ModelConfig, policy: str, camera_mode: str, independent_frames
     return advance
 
 
-def _shared_patches(params, cfg: ModelConfig, frame, dtype):
-    return aggregator.patch_tokens(params["aggregator"], cfg, frame[None].astype(dtype))
+def _shared_patches(params, cfg: ModelConfig, frame):
+    return aggregator.patch_tokens(params["aggregator"], cfg, frame[None])
 
 
 def make_sweep_step(cfg: ModelConfig, policy: str, *, camera_mode: str = "upstream", independent_frames=False):
@@ -126,7 +121,7 @@ def make_sweep_step(cfg: ModelConfig, policy: str, *, camera_mode: str = "upstre
     advance = _advance(cfg, policy, camera_mode, independent_frames)
 
     def step_all(params, states, frame):
-        patches = None if independent_frames else _shared_patches(params, cfg, frame, _member_dtype(states))
+        patches = None if independent_frames else _shared_patches(params, cfg, frame)
         return advance(params, states, frame, patches)
 
     return jax.jit(step_all, donate_argnums=(1,))
@@ -138,13 +133,8 @@ def make_multi_policy_step(cfg: ModelConfig, policies: Sequence[str], *, camera_
     advances = {p: _advance(cfg, p, camera_mode, False) for p in policies}
 
     def step_all(params, states, frame):
-        patches = {}  # per dtype of the members' caches
-        results = {}
-        for p in policies:
-            dtype = jnp.dtype(_member_dtype(states[p]))
-            if dtype not in patches:
-                patches[dtype] = _shared_patches(params, cfg, frame, dtype)
-            results[p] = advances[p](params, states[p], frame, patches[dtype])
+        patches = _shared_patches(params, cfg, frame)  # the cache dtype does not change the patch tokens
+        results = {p: advances[p](params, states[p], frame, patches) for p in policies}
         return {p: r[0] for p, r in results.items()}, {p: r[1] for p, r in results.items()}
 
     return jax.jit(step_all, donate_argnums=(1,))

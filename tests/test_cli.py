@@ -30,7 +30,10 @@ HAVE_TRIMESH = importlib.util.find_spec("trimesh") is not None
 
 
 def run_cli(capsys, *argv) -> tuple[int, str, str]:
-    code = cli.main([str(a) for a in argv])
+    try:
+        code = cli.main([str(a) for a in argv])
+    except SystemExit as exit_info:  # argparse refuses a value while parsing
+        code = exit_info.code
     captured = capsys.readouterr()
     return code, captured.out, captured.err
 
@@ -198,27 +201,52 @@ def test_example_with_random_weights_warns_loudly_and_scores_worse(capsys, tmp_p
 
 
 def test_weights_without_a_checkpoint():
-    """The shipped weights by default or for their own preset; random ones for --random-weights (default tiny) or
-    another preset; the example's default size follows."""
+    """The shipped weights of the preset (small_scenes by default, small_scenes_track with --track or for
+    small_track); random ones only for --random-weights (default tiny, tiny_track with --track); a preset without
+    shipped weights and no --random-weights is refused; the example's default size follows."""
     from evict3r_jax import pretrained
 
     shipped = runner.load_model()
     assert shipped.pretrained == "small_scenes" and not shipped.random_weights and shipped.warning is None
     assert shipped.cfg == runner.config_lib.small() and shipped.config_name == "small"
-    assert NOT_RELEASED in shipped.note
+    assert NOT_RELEASED in shipped.note and "--checkpoint hf:lch01/StreamVGGT" in shipped.note
     assert runner.load_model(preset="small").pretrained == "small_scenes"
     assert runner.resolve_config(None, None) == (runner.config_lib.small(), "small")
+    assert runner.resolve_config(None, None, track=True) == (runner.config_lib.small_track(), "small_track")
+    assert runner.resolve_config(None, "small_track") == (runner.config_lib.small_track(), "small_track")
     assert runner.resolve_config(None, None, random_weights=True) == (runner.config_lib.tiny(), "tiny")
-    random = runner.load_model(preset="tiny")
+    assert runner.resolve_config(None, None, random_weights=True, track=True) == (runner.config_lib.tiny_track(),
+                                                                                  "tiny_track")
+    tracked = runner.load_model(track=True)
+    assert tracked.pretrained == "small_scenes_track" and tracked.cfg.with_track_head and not tracked.random_weights
+    assert "small_scenes with a track head trained on top of it" in tracked.note
+    random = runner.load_model(preset="tiny", random_weights=True)
     assert random.random_weights and random.pretrained is None and random.note is None
-    assert "RANDOM WEIGHTS" in random.warning and "--preset tiny" in random.warning
+    assert "RANDOM WEIGHTS" in random.warning and "--random-weights" in random.warning
+    for preset in ("tiny", "streamvggt_1b"):
+        with pytest.raises(runner.RunError, match=f"--preset {preset}: there are no shipped weights .*"
+                                                  "--checkpoint .*--random-weights"):
+            runner.resolve_config(None, preset)
+    with pytest.raises(runner.RunError, match="unknown preset 'nope'"):
+        runner.resolve_config(None, "nope")
     assert pretrained.image_size() == (112, 84) and runner.example_size(112) == (112, 84)
     assert runner.example_run_size() == runner.example_run_size(preset="small") == 112
+    assert runner.example_run_size(track=True) == runner.example_run_size(preset="small_track") == 112
     assert runner.example_run_size(random_weights=True) == runner.example_run_size(preset="tiny") == 518
     assert runner.example_run_size(checkpoint="ckpt") == 518
     assert runner.example_run_size(model=shipped) == 112 and runner.example_run_size(model=random) == 518
     with pytest.raises(runner.RunError, match="--random-weights"):
         runner.load_model("ckpt", random_weights=True)
+
+
+def test_a_preset_without_shipped_weights_needs_random_weights(capsys, tmp_path):
+    code, out, err = run_cli(capsys, "run", "--example", "--example-frames", 2, "--out", tmp_path / "out",
+                             "--preset", "tiny", *FAST)
+    assert code == 2 and "Traceback" not in err
+    for text in ("--preset tiny", "no shipped weights", "small_scenes for small", "--checkpoint hf:lch01/StreamVGGT",
+                 "--random-weights"):
+        assert text in err, (text, err)
+    assert not (tmp_path / "out").exists()   # refused before the example is written
 
 
 def test_random_weights_with_a_checkpoint_is_refused(capsys, tmp_path, example_input):
@@ -318,7 +346,7 @@ def test_unreadable_video(capsys, tmp_path):
     assert_refused(capsys, ["run", video, "--out", tmp_path / "out", *FAST], video, "unreadable")
 
 
-@pytest.mark.parametrize("capacity, needle", [("3", "the stream has 6 frames"), ("0", "must be an integer >= 1"),
+@pytest.mark.parametrize("capacity, needle", [("3", "the stream has 6 frames"), ("0", "must be >= 1"),
                                               ("100000000", "more than the")])
 def test_impossible_capacity(capsys, tmp_path, example_input, capacity, needle):
     assert_refused(capsys, ["run", example_input, "--out", tmp_path / "out", "--capacity-frames", capacity, *FAST],
@@ -326,10 +354,10 @@ def test_impossible_capacity(capsys, tmp_path, example_input, capacity, needle):
 
 
 @pytest.mark.parametrize("option, value, needle", [
-    ("--stride", "0", "integer >= 1"),
+    ("--stride", "0", "must be >= 1"),
     ("--size", "100", "multiple of 14"),
     ("--preset", "huge", "unknown preset"),
-    ("--conf-percentile", "150", "[0, 100]"),
+    ("--conf-percentile", "150", "must be <= 100"),
 ])
 def test_bad_options(capsys, tmp_path, example_input, option, value, needle):
     assert_refused(capsys, ["run", example_input, "--out", tmp_path / "out", *FAST, option, value], option, needle)
@@ -488,7 +516,7 @@ def test_torch_checkpoint_converted_on_the_fly_and_cached(capsys, tmp_path, tiny
     assert len(entries) == 1 and entries[0].name.startswith("tiny-tiny-")
     first = eio.read_json(tmp_path / "out" / "summary.json")
     assert first["model"]["conversion"]["mapped"] > 0 and first["random_weights"] is False
-    code, out, err = run_cli(capsys, *argv)
+    code, out, err = run_cli(capsys, *argv, "--overwrite")
     assert code == 0, err
     assert "using the converted copy" in err
     second = eio.read_json(tmp_path / "out" / "summary.json")

@@ -130,6 +130,9 @@ def test_checkpoint_in_parts_round_trips_and_older_single_item_ones_still_load(t
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     dropped = parts[0].pop(0)
     (tmp_path / "parts" / checkpoint.PARTS_FILE).write_text(json.dumps({"parts": parts}))
+    with pytest.raises(checkpoint.CheckpointDamaged, match=f"{checkpoint.PARTS_FILE} is truncated"):
+        load_checkpoint(tmp_path / "parts")   # its size no longer matches the manifest written with it
+    (tmp_path / "parts" / checkpoint.FILES_MANIFEST).unlink()   # as a checkpoint written before manifests
     with pytest.raises(ValueError, match="missing .*" + ".".join(map(str, dropped))):
         load_checkpoint(tmp_path / "parts")
 

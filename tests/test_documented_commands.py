@@ -1,12 +1,14 @@
-"""Every command line the README's "The tool" section and ``run --help`` show, run at tiny size: each must exit 0
+"""Every command line the README's "Quick start" section and ``run --help`` show, run at tiny size: each must exit 0
 with no traceback and no ``--- Logging error ---`` (a bad %-format in a log call prints one and carries on, so
 nothing else notices it).
 
 The lines run as written, in a scratch folder that holds what they name (``frames/``, ``video.mp4``, a
 ``checkpoints.pth`` of the tiny preset), with ``--size`` and ``--max-frames`` appended (argparse keeps the last of
 a repeated option), ``--preset tiny`` for the torch checkpoint, and the real-model byte budget scaled to the tiny
-model. Lines without ``--checkpoint`` run the shipped weights (preset small), as a user's would, or random tiny
-ones with ``--random-weights``. Lines whose arguments are placeholders for a user's data (``eval ... --data ROOT``)
+model. A hub name (``--checkpoint hf:lch01/StreamVGGT``, a 5 GB download) is replaced by that tiny
+``checkpoints.pth``: the rest of the line runs as written (the download has tests of its own). Lines without
+``--checkpoint`` run the shipped weights (preset small), as a user's would, or random tiny ones with
+``--random-weights``. Lines whose arguments are placeholders for a user's data (``eval ... --data ROOT``)
 run with ``--help``.
 """
 
@@ -42,13 +44,14 @@ def tiny_bytes_budget() -> str:
 
 SCALED_VALUES = {"512MB": tiny_bytes_budget()}
 PLACEHOLDERS = ("ROOT", "CKPT")    # a user's data: such lines run with --help
+HUB_PREFIX = "hf:"                 # a hub checkpoint: the scratch folder's tiny torch file stands in for it
 CONSOLE_FAULTS = ("Traceback", "--- Logging error ---")
 
 
 def readme_tool_commands() -> list[str]:
-    """The evict3r-jax lines of the first code block under README's "## The tool"."""
+    """The evict3r-jax lines of the first code block under README's "## Quick start"."""
     text = (ROOT / "README.md").read_text()
-    section = text.split("## The tool", 1)[1]
+    section = text.split("## Quick start", 1)[1]
     block = section.split("```bash", 1)[1].split("```", 1)[0]
     return [line.split("#", 1)[0].strip() for line in block.splitlines() if line.startswith("evict3r-jax ")]
 
@@ -61,6 +64,7 @@ def help_example_commands() -> list[str]:
 
 def tiny_argv(line: str) -> list[str]:
     argv = [SCALED_VALUES.get(word, word) for word in shlex.split(line)[1:]]
+    argv = ["checkpoints.pth" if word.startswith(HUB_PREFIX) else word for word in argv]
     if any(word in PLACEHOLDERS for word in argv):
         return [word for word in argv if not word.startswith("-") and word not in PLACEHOLDERS][:2] + ["--help"]
     if "--checkpoint-every" in argv:
@@ -114,6 +118,7 @@ def ordered(lines: list[str]) -> list[str]:
 def test_the_documented_lines_are_found():
     lines = readme_tool_commands()
     assert len(lines) >= 7 and any("--budget" in line for line in lines)
+    assert any("--checkpoint hf:lch01/StreamVGGT" in line for line in lines)   # the released model, in one flag
     assert help_example_commands()
 
 

@@ -25,7 +25,7 @@ def run_cli(capsys, *argv):
 def tracked(tmp_path_factory):
     out = tmp_path_factory.mktemp("tracked")
     code = cli.main(["run", "--example", "--example-frames", str(FRAMES), "--size", str(SIZE), "--out", str(out),
-                     "--preset", "tiny_track", "--budget", "0.5", "--track", "grid:3", "-q",
+                     "--preset", "tiny_track", "--random-weights", "--budget", "0.5", "--track", "grid:3", "-q",
                      "--no-compilation-cache"])
     assert code == 0
     return out
@@ -94,15 +94,15 @@ def test_points_file_parsing(tmp_path):
 @pytest.mark.parametrize("content, extra, message", [
     ("1 2\n3 oops\n", (), "line 2"),
     ("10 10\n60 10\n", (), "point 2 (60, 10) is outside"),
-    (None, ("--preset", "tiny"), "has no track head"),
-    (None, ("--preset", "tiny_track", "--checkpoint-every", "2"), "--checkpoint-every"),
+    (None, ("--preset", "tiny", "--random-weights"), "has no track head"),
+    (None, ("--preset", "tiny_track", "--random-weights", "--checkpoint-every", "2"), "--checkpoint-every"),
 ])
 def test_refusals_exit_2(tmp_path, capsys, content, extra, message):
     track = "grid:3"
     if content is not None:
         track = str(tmp_path / "points.txt")
         (tmp_path / "points.txt").write_text(content)
-        extra = ("--preset", "tiny_track")
+        extra = ("--preset", "tiny_track", "--random-weights")
     out = tmp_path / "out"
     code, _, err = run_cli(capsys, "run", "--example", "--example-frames", "2", "--size", str(SIZE), "--out",
                            str(out), "--track", track, "-q", *extra)

@@ -15,7 +15,8 @@ DESCRIPTION = ("Convert a torch StreamVGGT checkpoint (.pth/.pt/.safetensors) in
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m weights_convert", description=DESCRIPTION)
-    parser.add_argument("source", metavar="IN", help="torch checkpoint (.pth/.pt/.safetensors)")
+    parser.add_argument("source", metavar="IN", help="torch checkpoint (.pth/.pt/.safetensors), or a hub name "
+                        "hf:OWNER/REPO[/FILE][@REVISION] (hf:lch01/StreamVGGT: the released checkpoints.pth)")
     parser.add_argument("destination", metavar="OUT", help="output orbax checkpoint directory")
     parser.add_argument("--preset", default="streamvggt_1b", help="architecture (default streamvggt_1b)")
     parser.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="info")

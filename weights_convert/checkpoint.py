@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
+from pathlib import Path
 
 import jax
 import orbax.checkpoint as ocp
@@ -23,6 +25,91 @@ def _checkpointer() -> ocp.Checkpointer:
     """A synchronous orbax checkpointer with bounded staging (see CONCURRENT_GB)."""
     return ocp.Checkpointer(ocp.StandardCheckpointHandler(save_concurrent_gb=CONCURRENT_GB,
                                                           restore_concurrent_gb=CONCURRENT_GB))
+
+
+FILES_MANIFEST = "files.json"  # every file of the checkpoint and its size, written last: what damage is told by
+
+
+class CheckpointDamaged(ValueError):
+    """A checkpoint directory with a file missing or cut short (a copy that failed, a full disk): not a
+    checkpoint of another config. The message names the file."""
+
+
+def write_manifest(directory: str | os.PathLike) -> None:
+    """Record every file under ``directory`` with its size (``check_manifest`` compares them before a restore)."""
+    root = Path(directory)
+    files = {str(path.relative_to(root)): path.stat().st_size for path in sorted(root.rglob("*"))
+             if path.is_file() and path.name != FILES_MANIFEST}
+    with open(root / FILES_MANIFEST, "w") as f:
+        json.dump({"files": files}, f, indent=0)
+
+
+def check_manifest(directory: str | os.PathLike, what: str = "checkpoint") -> None:
+    """CheckpointDamaged naming the first file listed in the manifest that is missing or has another size;
+    nothing to check in a directory written before manifests."""
+    root = Path(directory)
+    try:
+        with open(root / FILES_MANIFEST) as f:
+            files = json.load(f)["files"]
+    except FileNotFoundError:
+        return
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise CheckpointDamaged(f"{what} {root} is damaged: {FILES_MANIFEST} is unreadable ({error})") from None
+    for name, size in files.items():
+        path = root / name
+        if not path.is_file():
+            raise CheckpointDamaged(f"{what} {root} is damaged: {name} is missing")
+        actual = path.stat().st_size
+        if actual != size:
+            state = "truncated" if actual < size else "longer than written"
+            raise CheckpointDamaged(f"{what} {root} is damaged: {name} is {state} ({actual} of {size} bytes)")
+
+
+# Words of TensorStore's and orbax's errors for a file that is gone or cut short (a checkpoint without a manifest).
+DAMAGE_WORDS = ("NOT_FOUND", "DATA_LOSS", "OUT_OF_RANGE", "error while reading", "Error reading", "No such file",
+                "truncated", "Unexpected end", "corrupt")
+
+
+def is_damage(error: BaseException) -> bool:
+    """Whether a restore error (or one it was raised from) says a file is missing or cut short, rather than that
+    the tree does not fit."""
+    while error is not None:
+        if isinstance(error, (FileNotFoundError, EOFError)) or any(word in str(error) for word in DAMAGE_WORDS):
+            return True
+        error = error.__cause__ or error.__context__
+    return False
+
+
+def damage_message(what: str, directory, error: BaseException) -> str:
+    """The one line for a damaged checkpoint without a manifest: TensorStore's first line, never its spec."""
+    first = str(error).split(". See full TensorStore details")[0].splitlines()[0] if str(error) else ""
+    return f"{what} {directory} is damaged: a data file is missing or truncated ({type(error).__name__}: {first})"
+
+
+def claim_destination(directory: str | os.PathLike, overwrite: bool = False) -> None:
+    """Refuse (ConversionError) to write a checkpoint into a folder that is not empty, unless ``overwrite``; with
+    it, remove the checkpoint there first (a folder holding other files is still refused: nothing of the
+    user's is deleted)."""
+    from weights_convert.convert import ConversionError
+
+    root = Path(directory).expanduser()
+    if not root.is_dir() or not any(root.iterdir()):
+        return
+    if not overwrite:
+        raise ConversionError(f"output {root} is not empty: choose an empty or new folder, or pass --overwrite to "
+                              "replace the checkpoint there")
+    ours = {CONFIG_FILE, PARAMS_DIR, PARTS_FILE, FILES_MANIFEST}
+    others = sorted(p.name for p in root.iterdir() if p.name not in ours)
+    if others or not (root / CONFIG_FILE).exists():
+        raise ConversionError(f"output {root} holds files that are not an evict3r-jax checkpoint "
+                              f"({', '.join(others[:4]) or 'no ' + CONFIG_FILE}): --overwrite replaces only a "
+                              "checkpoint; choose an empty or new folder")
+    for name in ours:
+        path = root / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
 
 
 def config_to_dict(cfg: ModelConfig) -> dict:
@@ -95,6 +182,7 @@ def save_checkpoint(directory: str | os.PathLike, params: dict, cfg: ModelConfig
         json.dump({"parts": [[list(path) for path in names] for names in parts]}, f)
     with open(os.path.join(directory, CONFIG_FILE), "w") as f:
         json.dump(config_to_dict(cfg), f, indent=2)
+    write_manifest(directory)
     return directory
 
 
@@ -103,22 +191,34 @@ def load_checkpoint(directory: str | os.PathLike, sharding: jax.sharding.Shardin
 
     Every leaf is restored with an explicit sharding (default: replicated on the first device).
     """
-    from evict3r_jax.model import abstract_params, split_stacked_camera_trunk, stacked_camera_trunk_paths
+    from evict3r_jax.model import abstract_params, stacked_camera_trunk_paths
 
     directory = os.path.abspath(os.fspath(directory))
     cfg_path = os.path.join(directory, CONFIG_FILE)
     if not os.path.exists(cfg_path):
         raise FileNotFoundError(f"{directory} is not an evict3r-jax checkpoint (no {CONFIG_FILE})")
+    check_manifest(directory)
     with open(cfg_path) as f:
         cfg = config_from_dict(json.load(f))
     sharding = sharding or jax.sharding.SingleDeviceSharding(jax.devices()[0])
     target = jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sharding),
                                     abstract_params(cfg))
-    parts_path = os.path.join(directory, PARTS_FILE)
     wanted = _leaf_paths(target)
     # Checkpoints written before the camera trunk got one parameter set per block hold it stacked: restored in
     # that layout, then split (model.split_stacked_camera_trunk).
     legacy = stacked_camera_trunk_paths(wanted)
+    try:
+        return _restore(directory, cfg, target, wanted, legacy)
+    except Exception as error:  # noqa: BLE001 - sorted into damage (named) and everything else (re-raised)
+        if is_damage(error):
+            raise CheckpointDamaged(damage_message("checkpoint", directory, error)) from error
+        raise
+
+
+def _restore(directory: str, cfg: ModelConfig, target, wanted: dict, legacy: dict):
+    from evict3r_jax.model import split_stacked_camera_trunk
+
+    parts_path = os.path.join(directory, PARTS_FILE)
     with _checkpointer() as ckpt:
         if not os.path.exists(parts_path):  # one orbax item (checkpoints written before the parts)
             item = os.path.join(directory, PARAMS_DIR)

@@ -15,6 +15,7 @@ import os
 from pathlib import Path
 
 from evict3r_jax import config as config_lib
+from weights_convert import hub
 from weights_convert.checkpoint import save_checkpoint
 from weights_convert.convert import ConversionError, ConversionReport, convert_state_dict, load_torch_state_dict, plan
 
@@ -119,8 +120,12 @@ def convert_torch_file(path: str | os.PathLike, cfg: config_lib.ModelConfig, lis
 
 
 def convert_file(source: str | os.PathLike, destination: str | os.PathLike, preset: str = "streamvggt_1b",
-                 list_all: bool = False) -> ConversionReport:
-    """Convert a torch checkpoint file into an orbax directory; returns the report. Nothing is written on refusal."""
+                 list_all: bool = False, progress: bool = True) -> ConversionReport:
+    """Convert a torch checkpoint file, or a hub file ``hf:OWNER/REPO[/FILE][@REVISION]`` (downloaded into the hub
+    cache first, ``weights_convert.hub``), into an orbax directory; returns the report. Nothing is written on
+    refusal."""
+    if hub.is_hub_spec(source):
+        source = hub.download(hub.parse_hub_spec(source), progress=progress).path
     source, destination = Path(source).expanduser(), Path(destination).expanduser()
     if not source.is_file():
         raise ConversionError(f"checkpoint {source} does not exist" if not source.exists()

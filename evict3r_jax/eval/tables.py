@@ -166,11 +166,14 @@ def markdown(results: dict) -> str:
     model = results["model"]
     lines = [f"# {TASK_TITLES[task]}", ""]
     if model.get("random_weights"):
-        lines += ["**RANDOM WEIGHTS: no checkpoint was given, every number below is meaningless.**", ""]
+        lines += ["**RANDOM WEIGHTS (--random-weights): every number below is meaningless.**", ""]
     if model.get("checkpoint"):
         model_line = f"{model.get('config_name')} (checkpoint {model['checkpoint']})"
     elif model.get("random_weights"):
         model_line = f"{model.get('config_name')} (random init, seed {model.get('seed')})"
+    elif model.get("pretrained"):
+        model_line = (f"{model.get('config_name')} (the shipped weights {model['pretrained']}, trained on generated "
+                      "scenes only, not the released checkpoint)")
     else:
         model_line = model.get("config_name") or "(not described: run_eval got no model_info)"
     lines += [

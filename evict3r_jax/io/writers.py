@@ -46,9 +46,12 @@ def atomic_output(path: str | os.PathLike) -> Iterator[BinaryIO]:
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(handle.name, destination)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
+    except BaseException as error:
+        with contextlib.suppress(OSError):
             os.unlink(handle.name)
+        if isinstance(error, OSError) and error.filename is None and error.errno is not None:
+            # A write into the open file (a full disk) does not say which file: name the destination.
+            raise OSError(error.errno, error.strerror, str(destination)) from error
         raise
 
 

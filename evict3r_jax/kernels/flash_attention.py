@@ -8,25 +8,42 @@ Contract of ``layers.blocked_attention`` (the reference this must equal):
 where key_totals[j] = sum_q mean_h softmax(q k^T / sqrt(d))[h, q, j] over the allowed keys, masked keys give 0,
 and with no allowed key at all the output is 0 (not NaN).
 
-One Pallas program per (head, query tile) of ``block_q`` rows:
-  1. sweep the key tiles of ``block_k`` keys with an online softmax (running max, denominator and float32
-     accumulator); a key tile without an allowed key is skipped by a real branch (``lax.cond`` on a scalar, which
-     stays a branch under ``jax.vmap`` too: the batching rule adds a grid axis, it does not vectorise the body);
-  2. with the rows' final log-sum-exp, sweep the key tiles again and write, per key, the sum over the tile's
-     queries of exp(s - lse) (exactly the softmax probability) into a per-(head, query tile) row of partial
-     totals [h, q_tiles, 1, c]. Skipped tiles write zeros. The partials are summed (and divided by h) outside,
-     so the statistic is deterministic (no atomics) and the same code lowers for Triton and Mosaic.
+Outside the kernel (XLA, a few [c]-sized ops): the key tiles of ``block_k`` keys that hold an allowed key, as a
+compact list of tile indices and its count (``jnp.nonzero(..., size=k_tiles)``; the unused tail repeats the last
+listed tile), and the mask as an additive float32 bias row (0 or ``MASK_VALUE``). The kernel never branches on
+the mask: it runs over the listed tiles only, so a step costs the tiles the cache holds, not its capacity.
 
-Scores, softmax and both accumulations are float32; inputs float32 (dots at HIGHEST precision: IEEE on GPU, not
-TF32) or bfloat16 (p is cast to bf16 for the p @ v dot, as the reference does).
+GPU (Triton): one program per (head, query tile of ``block_q`` rows); two loops to the traced tile count, with
+the K/V loads and the dots at the loops' top level (no branch around them), which is what Triton's software
+pipeliner multi-buffers (``num_stages``):
+  1. online softmax over the listed tiles (running max, denominator, float32 accumulator);
+  2. with the rows' final log-sum-exp, the per-key sums over the tile's queries of exp(s - lse) (exactly the
+     softmax probability), one [1, block_k] row per listed tile.
+
+TPU (Mosaic): the same two sweeps as a sequential ("arbitrary") grid axis of 2 x k_tiles steps over the listed
+tiles, whose indices are scalar-prefetched (``PrefetchScalarGridSpec``) into the K/V/bias index maps, so Pallas
+DMAs only the listed tiles (steps past the count repeat the last tile's block index: no copy, the body is
+skipped by ``pl.when``). VMEM holds a few tiles (``kernels.lowered.tpu_vmem``) whatever the capacity; the running max,
+denominator and accumulator live in VMEM scratch, the max and denominator lane-replicated [block_q, 128].
+
+Both write the statistic as per-(head, query tile, listed tile) rows, summed over heads and query tiles and put
+back in key order in XLA, so it is deterministic (no atomics).
+
+Precision: one rule for the kernel and ``layers.blocked_attention`` on every backend (``matmul_precision``):
+float32 inputs run both dots at HIGHEST (IEEE float32 products: no TF32 on GPU, the 6-pass MXU form on TPU),
+bfloat16 inputs at DEFAULT (bf16 products are exact in float32; p is cast to bf16 for the p @ v dot in both). Both
+scale q by 1/sqrt(d) in its own dtype before the q k^T dot. So "the same tokens" means: the two paths compute
+the same products and differ only in the order of the float32 sums (tile sizes, online-softmax order), about
+1e-6 relative in the statistic; the kept sets are equal except where two keys' priorities tie to within that.
 
 Padding, done here, never by the caller: the query rows up to a multiple of ``block_q`` (padded rows are dropped
-from the output and masked out of the totals), the keys up to a multiple of ``block_k`` (as disallowed keys; a
-cache whose capacity is a multiple of ``block_k``, e.g. of the 1024-key blocks ``stream`` uses, is not copied), and
-on GPU the head dim up to a power of two >= 16 (zero columns change no score).
+from the output and kept out of the statistic by an infinite log-sum-exp), the keys up to a multiple of
+``block_k`` (as disallowed keys; a cache whose capacity is a multiple of ``block_k``, e.g. of the 1024-key blocks
+``stream`` uses, is not copied), and on GPU the head dim up to a power of two >= 16 (zero columns change no score).
 
 ``interpret=None`` picks Pallas interpret mode on CPU, the compiled kernel elsewhere (Triton on GPU, Mosaic on
-TPU). Interpret mode uses the GPU tiling by default, so CPU tests run the padding a GPU run does.
+TPU). Interpret mode runs the GPU kernel by default (``target="tpu"`` runs the TPU one), so CPU tests run the
+padding and the loops a device run does.
 """
 
 from __future__ import annotations
@@ -36,18 +53,22 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 from jax.experimental import pallas as pl
 
-from evict3r_jax.layers import MASK_VALUE
+from evict3r_jax.layers import MASK_VALUE, matmul_precision
 
-DEFAULT_BLOCK_Q = 64
-DEFAULT_BLOCK_K = 128
+DEFAULT_BLOCKS = {"gpu": (64, 128), "tpu": (128, 512)}   # (block_q, block_k) by target
+LANES = 128
+DIMS_QK = (((1,), (1,)), ((), ()))                          # q @ k^T without a transpose
+DIMS_PV = (((1,), (0,)), ((), ()))
 
 
 @dataclasses.dataclass(frozen=True)
 class Tiles:
     """How an [h, m, d] x [h, c, d] problem is tiled and padded for one target."""
+    target: str
     block_q: int
     block_k: int
     m_pad: int       # query rows after padding (a multiple of block_q)
@@ -67,12 +88,20 @@ def _round_up(x: int, to: int) -> int:
     return -(-x // to) * to
 
 
+def sublanes(dtype) -> int:
+    """Rows of a TPU vreg tile for ``dtype``: 8 for 32-bit, 16 for 16-bit (bf16's native tile is 16 x 128)."""
+    return 8 * 4 // jnp.dtype(dtype).itemsize
+
+
 def plan_tiles(m: int, c: int, d: int, target: str = "gpu", block_q: int | None = None,
-               block_k: int | None = None) -> Tiles:
-    """Tile sizes and padding for ``target`` ("gpu": Triton wants power-of-two tiles >= 16; "tpu": query tiles
-    a multiple of 8 sublanes, key tiles a multiple of 128 lanes)."""
-    bq = DEFAULT_BLOCK_Q if block_q is None else block_q
-    bk = DEFAULT_BLOCK_K if block_k is None else block_k
+               block_k: int | None = None, dtype=jnp.float32) -> Tiles:
+    """Tile sizes and padding for ``target``. "gpu": Triton wants power-of-two tiles >= 16 (defaults 64 x 128,
+    clipped to the problem). "tpu": query tiles a multiple of ``sublanes(dtype)`` (16 rows for bf16, 8 for f32;
+    default 128, clipped to m rounded up to that), key tiles a multiple of 128 lanes (default 512)."""
+    if target not in DEFAULT_BLOCKS:
+        raise ValueError(f"unknown target {target!r} (gpu or tpu)")
+    bq = DEFAULT_BLOCKS[target][0] if block_q is None else block_q
+    bk = DEFAULT_BLOCKS[target][1] if block_k is None else block_k
     if target == "gpu":
         for name, b in (("block_q", bq), ("block_k", bk)):
             if b < 16 or b & (b - 1):
@@ -80,174 +109,321 @@ def plan_tiles(m: int, c: int, d: int, target: str = "gpu", block_q: int | None 
         bq = min(bq, max(16, pl.next_power_of_2(m)))
         bk = min(bk, max(16, pl.next_power_of_2(c)))
         d_pad = max(16, pl.next_power_of_2(d))
-    elif target == "tpu":
-        if bq % 8 or bk % 128:
-            raise ValueError(f"block_q={bq} must be a multiple of 8 and block_k={bk} of 128 on TPU")
-        bq = min(bq, _round_up(m, 8))
-        bk = min(bk, _round_up(c, 128))
-        d_pad = d  # a block dim equal to the full array dim is always legal in Mosaic
     else:
-        raise ValueError(f"unknown target {target!r} (gpu or tpu)")
-    return Tiles(block_q=bq, block_k=bk, m_pad=_round_up(m, bq), c_pad=_round_up(c, bk), d_pad=d_pad)
+        rows = sublanes(dtype)
+        if bq % rows or bk % LANES:
+            raise ValueError(f"block_q={bq} must be a multiple of {rows} ({jnp.dtype(dtype).name}) and "
+                             f"block_k={bk} of {LANES} on TPU")
+        bq = min(bq, _round_up(m, rows))
+        bk = min(bk, _round_up(c, LANES))
+        # A block dim equal to the full array dim is legal in Mosaic; above one vreg, whole vregs of lanes.
+        d_pad = d if d <= LANES else _round_up(d, LANES)
+    return Tiles(target=target, block_q=bq, block_k=bk, m_pad=_round_up(m, bq), c_pad=_round_up(c, bk),
+                 d_pad=d_pad)
 
 
-def _kernel(q_ref, k_ref, v_ref, allowed_ref, o_ref, *tot_refs, scale: float, tiles: Tiles, m: int,
-            precision):
+def num_warps_for(tiles: Tiles) -> int:
+    """Triton warps: 8 where the padded head size is 128 or more (as JAX's own GPU attention), else 4."""
+    return 8 if tiles.d_pad >= 128 else 4
+
+
+# ------------------------------------------------------------------------------------------------ GPU kernel
+def _gpu_kernel(idx_ref, count_ref, q_ref, k_ref, v_ref, bias_ref, o_ref, *tot_refs, tiles: Tiles, m: int,
+                precision):
     bq, bk = tiles.block_q, tiles.block_k
-    q = q_ref[...]                                                   # [bq, dp]
-    dims_qk = (((1,), (1,)), ((), ()))                               # q @ k^T without a transpose
-    dims_pv = (((1,), (0,)), ((), ()))
+    q = q_ref[...]                                                   # [bq, dp], already scaled by 1/sqrt(d)
+    n = count_ref[0]                                                 # listed (non-empty) key tiles
 
-    def tile_start(j):
-        return pl.multiple_of(j * bk, bk)
+    def tile(j):
+        start = pl.multiple_of(idx_ref[j] * bk, bk)
+        return pl.ds(start, bk)
 
-    def tile_allowed(start):
-        """The tile's mask [1, bk] and whether any key of it is allowed (one load of the mask)."""
-        a = allowed_ref[:, pl.ds(start, bk)]
-        return a > 0, jnp.max(a) > 0
+    def scores(keys):
+        kb = k_ref[keys, :]                                          # [bk, dp]
+        s = lax.dot_general(q, kb, DIMS_QK, precision=precision, preferred_element_type=jnp.float32)
+        return s + bias_ref[:, keys]                                 # [bq, bk] + [1, bk] float32
 
-    def logits(start, ab):
-        kb = k_ref[pl.ds(start, bk), :]                              # [bk, dp]
-        s = lax.dot_general(q, kb, dims_qk, precision=precision, preferred_element_type=jnp.float32) * scale
-        return jnp.where(ab, s, MASK_VALUE)                          # [bq, bk] float32
-
-    # Sweep 1: online softmax over the key tiles.
     def online(j, carry):
-        start = tile_start(j)
-        ab, any_allowed = tile_allowed(start)
+        mx, den, acc = carry
+        keys = tile(j)
+        s = scores(keys)
+        mx_new = jnp.maximum(mx, jnp.max(s, axis=1))
+        p = jnp.exp(s - mx_new[:, None])                            # masked keys: exp(-1e30 - max) == 0
+        corr = jnp.exp(mx - mx_new)
+        vb = v_ref[keys, :]
+        pv = lax.dot_general(p.astype(vb.dtype), vb, DIMS_PV, precision=precision,
+                             preferred_element_type=jnp.float32)
+        return mx_new, den * corr + jnp.sum(p, axis=1), acc * corr[:, None] + pv
 
-        def update(carry):
-            mx, den, acc = carry
-            s = logits(start, ab)
-            mx_new = jnp.maximum(mx, jnp.max(s, axis=1, keepdims=True))
-            p = jnp.where(ab, jnp.exp(s - mx_new), 0.0)
-            corr = jnp.exp(mx - mx_new)
-            den = den * corr + jnp.sum(p, axis=1, keepdims=True)
-            vb = v_ref[pl.ds(start, bk), :]
-            pv = lax.dot_general(p.astype(vb.dtype), vb, dims_pv, precision=precision,
-                                 preferred_element_type=jnp.float32)
-            return mx_new, den, acc * corr + pv
-
-        return lax.cond(any_allowed, update, lambda c: c, carry)
-
-    init = (jnp.full((bq, 1), MASK_VALUE, jnp.float32), jnp.zeros((bq, 1), jnp.float32),
+    init = (jnp.full((bq,), MASK_VALUE, jnp.float32), jnp.zeros((bq,), jnp.float32),
             jnp.zeros((bq, tiles.d_pad), jnp.float32))
-    mx, den, acc = lax.fori_loop(0, tiles.k_tiles, online, init)
+    mx, den, acc = lax.fori_loop(0, n, online, init)
     den = jnp.maximum(den, jnp.finfo(jnp.float32).tiny)              # no allowed key: output 0, not NaN
-    o_ref[...] = (acc / den).astype(o_ref.dtype)
+    o_ref[...] = (acc / den[:, None]).astype(o_ref.dtype)
     if not tot_refs:
         return
     (tot_ref,) = tot_refs
-    lse = mx + jnp.log(den)                                          # [bq, 1]
-    padded_rows = tiles.m_pad != m
-    if padded_rows:
-        row = pl.program_id(1) * bq + lax.broadcasted_iota(jnp.int32, (bq, bk), 0)
-        real_row = row < m
+    lse = mx + jnp.log(den)
+    if tiles.m_pad != m:                                             # padded query rows count for nothing
+        row = pl.program_id(1) * bq + jnp.arange(bq, dtype=jnp.int32)
+        lse = jnp.where(row < m, lse, jnp.inf)
 
-    # Sweep 2: per key, the sum over this tile's queries of the softmax probability exp(s - lse).
     def totals(j, carry):
-        start = tile_start(j)
-        ab, any_allowed = tile_allowed(start)
-
-        def column_sums():
-            p = jnp.where(ab, jnp.exp(logits(start, ab) - lse), 0.0)
-            if padded_rows:
-                p = jnp.where(real_row, p, 0.0)
-            return jnp.sum(p, axis=0, keepdims=True)                 # [1, bk]
-
-        tot_ref[:, pl.ds(start, bk)] = lax.cond(any_allowed, column_sums,
-                                                lambda: jnp.zeros((1, bk), jnp.float32))
+        p = jnp.exp(scores(tile(j)) - lse[:, None])
+        tot_ref[pl.ds(j, 1), :] = jnp.sum(p, axis=0, keepdims=True)  # [1, bk], row j of the listed tiles
         return carry
 
-    lax.fori_loop(0, tiles.k_tiles, totals, 0)
+    lax.fori_loop(0, n, totals, 0)
 
 
-def _target_of(backend: str) -> str:
-    return "tpu" if backend == "tpu" else "gpu"
+# ------------------------------------------------------------------------------------------------ TPU kernel
+def _lanes(x, n: int):
+    """A lane-replicated [rows, 128] value as [rows, n]."""
+    return x[:, :n] if n <= LANES else jnp.tile(x, (1, n // LANES))
 
 
-def _compiler_params(backend: str, num_warps: int | None, num_stages: int | None):
-    if backend == "tpu":
+def _tpu_kernel(idx_ref, count_ref, q_ref, k_ref, v_ref, bias_ref, o_ref, *rest, tiles: Tiles, m: int,
+                precision, with_key_totals: bool):
+    tot_ref = rest[0] if with_key_totals else None
+    mx_ref, den_ref, acc_ref = rest[-3:]                            # VMEM scratch
+    bq, bk, kt = tiles.block_q, tiles.block_k, tiles.k_tiles
+    i, j = pl.program_id(1), pl.program_id(2)                      # read here: not inside the branches
+    n = count_ref[0]
+
+    def scores():
+        s = lax.dot_general(q_ref[...], k_ref[...], DIMS_QK, precision=precision,
+                            preferred_element_type=jnp.float32)
+        return s + bias_ref[...]                                     # [bq, bk] + [1, bk] float32
+
+    @pl.when(j == 0)
+    def _():
+        mx_ref[...] = jnp.full(mx_ref.shape, MASK_VALUE, jnp.float32)
+        den_ref[...] = jnp.zeros(den_ref.shape, jnp.float32)
+        acc_ref[...] = jnp.zeros(acc_ref.shape, jnp.float32)
+
+    @pl.when(j < n)
+    def _():
+        s = scores()
+        mx_prev = mx_ref[...]                                        # [bq, 128]
+        mx_new = jnp.maximum(mx_prev, jnp.max(s, axis=1, keepdims=True))
+        p = jnp.exp(s - _lanes(mx_new, bk))
+        corr = jnp.exp(mx_prev - mx_new)
+        mx_ref[...] = mx_new
+        den_ref[...] = den_ref[...] * corr + jnp.sum(p, axis=1, keepdims=True)
+        v = v_ref[...]
+        pv = lax.dot_general(p.astype(v.dtype), v, DIMS_PV, precision=precision,
+                             preferred_element_type=jnp.float32)
+        acc_ref[...] = acc_ref[...] * _lanes(corr, tiles.d_pad) + pv
+
+    @pl.when(j == kt - 1)
+    def _():
+        den = jnp.maximum(den_ref[...], jnp.finfo(jnp.float32).tiny)  # no allowed key: output 0, not NaN
+        o_ref[...] = (acc_ref[...] / _lanes(den, tiles.d_pad)).astype(o_ref.dtype)
+        if with_key_totals:
+            lse = mx_ref[...] + jnp.log(den)
+            if tiles.m_pad != m:                                     # padded query rows count for nothing
+                row = i * bq + lax.broadcasted_iota(jnp.int32, (bq, LANES), 0)
+                lse = jnp.where(row < m, lse, jnp.inf)
+            mx_ref[...] = lse                                        # the second sweep reads it
+
+    if with_key_totals:
+        @pl.when((j >= kt) & (j - kt < n))
+        def _():
+            p = jnp.exp(scores() - _lanes(mx_ref[...], bk))
+            tot_ref[...] = jnp.sum(p, axis=0, keepdims=True)
+
+
+def _tpu_index_maps(kt: int):
+    """Block indices of the TPU grid (head, query tile, step): step j < kt is sweep 1 over listed tile j, step
+    kt + j sweep 2 over listed tile j. V stays on the last tile in sweep 2 (not copied again)."""
+    def listed(j, idx_ref):
+        return idx_ref[jnp.where(j < kt, j, j - kt)]
+
+    def position(j, count_ref):                                     # which statistic row sweep 2 writes
+        return jnp.clip(j - kt, 0, jnp.maximum(count_ref[0] - 1, 0))
+
+    return dict(
+        q=lambda hh, i, j, idx, cnt: (hh, i, 0),
+        k=lambda hh, i, j, idx, cnt: (hh, listed(j, idx), 0),
+        v=lambda hh, i, j, idx, cnt: (hh, idx[jnp.minimum(j, kt - 1)], 0),
+        bias=lambda hh, i, j, idx, cnt: (0, listed(j, idx)),
+        out=lambda hh, i, j, idx, cnt: (hh, i, 0),
+        tot=lambda hh, i, j, idx, cnt: (hh, i, position(j, cnt), 0, 0),
+    )
+
+
+# --------------------------------------------------------------------------------------------------- driver
+def listed_tiles(allowed_pad, block_k: int):
+    """(tile indices [k_tiles] int32, count [1] int32): the key tiles holding an allowed key, in order; the
+    tail past the count repeats the last listed tile (tile 0 when none), so a TPU step there copies nothing."""
+    any_allowed = allowed_pad.reshape(-1, block_k).any(axis=1)
+    kt = any_allowed.shape[0]
+    count = jnp.sum(any_allowed, dtype=jnp.int32)
+    (idx,) = jnp.nonzero(any_allowed, size=kt, fill_value=0)
+    idx = idx.astype(jnp.int32)
+    idx = jnp.where(jnp.arange(kt) < count, idx, idx[jnp.maximum(count - 1, 0)])
+    return idx, count[None]
+
+
+@dataclasses.dataclass(frozen=True)
+class KernelCost:
+    """What one call executes (padded tiles included, as the device runs them) and moves to or from HBM."""
+    flops: int
+    transcendentals: int
+    bytes_accessed: int
+
+
+def kernel_cost(tiles: Tiles, heads: int, listed: int, itemsize: int, with_key_totals: bool) -> KernelCost:
+    """FLOPs and bytes of one call over ``listed`` non-empty key tiles (the figures a roofline needs): per
+    program (head, query tile) and listed tile, the q k^T and p v dots and, with the statistic, q k^T again;
+    bytes as the programs request them (on GPU, L2 serves some of the repeats across a head's query tiles): q in
+    and out once per program, the tile list and count, K once per sweep and V once per listed tile, the bias
+    row per listed tile and sweep, the statistic's float32 row per listed tile."""
+    programs = heads * tiles.q_tiles
+    bq, bk, dp = tiles.block_q, tiles.block_k, tiles.d_pad
+    sweeps = 2 if with_key_totals else 1
+    dot = 2 * bq * bk * dp
+    flops = programs * listed * (dot * (1 + sweeps) + 6 * bq * bk)
+    transcendentals = programs * listed * (bq * bk * sweeps + bq)
+    tile_bytes = bk * dp * itemsize
+    moved = programs * (2 * bq * dp * itemsize + 4 * (tiles.k_tiles + 1)
+                        + listed * (tile_bytes * (1 + sweeps) + 4 * bk * sweeps
+                                    + (4 * bk if with_key_totals else 0)))
+    return KernelCost(int(flops), int(transcendentals), int(moved))
+
+
+def call_cost(q_shape, capacity: int, dtype, with_key_totals: bool, allowed=None, target: str = "gpu",
+              block_q: int | None = None, block_k: int | None = None) -> KernelCost:
+    """``kernel_cost`` of ``flash_attention`` on q [h, m, d] over ``capacity`` keys: over the tiles that
+    ``allowed`` (a [capacity] bool array, host or device) leaves non-empty, or every tile when it is None."""
+    h, m, d = q_shape
+    tiles = plan_tiles(m, capacity, d, target, block_q, block_k, dtype)
+    if allowed is None:
+        listed = tiles.k_tiles
+    else:
+        pad = np.zeros(tiles.c_pad, bool)
+        pad[:capacity] = np.asarray(allowed, bool)
+        listed = int(pad.reshape(tiles.k_tiles, tiles.block_k).any(axis=1).sum())
+    return kernel_cost(tiles, h, listed, jnp.dtype(dtype).itemsize, with_key_totals)
+
+
+def _compiler_params(tiles: Tiles, num_warps: int | None, num_stages: int | None):
+    if tiles.target == "tpu":
         from jax.experimental.pallas import tpu as pltpu
-        return pltpu.CompilerParams(dimension_semantics=("parallel", "parallel"))
+        return pltpu.CompilerParams(dimension_semantics=("parallel", "parallel", "arbitrary"))
     from jax.experimental.pallas import triton as pltriton
-    return pltriton.CompilerParams(num_warps=4 if num_warps is None else num_warps,
+    return pltriton.CompilerParams(num_warps=num_warps_for(tiles) if num_warps is None else num_warps,
                                    num_stages=2 if num_stages is None else num_stages)
 
 
+def _call_gpu(kernel, tiles: Tiles, h: int, dtype, with_key_totals: bool, **call):
+    bq, kt, dp, cp = tiles.block_q, tiles.k_tiles, tiles.d_pad, tiles.c_pad
+    in_specs = [
+        pl.BlockSpec((kt,), lambda hh, i: (0,)),
+        pl.BlockSpec((1,), lambda hh, i: (0,)),
+        pl.BlockSpec((None, bq, dp), lambda hh, i: (hh, i, 0)),
+        pl.BlockSpec((None, cp, dp), lambda hh, i: (hh, 0, 0)),      # whole heads in global memory
+        pl.BlockSpec((None, cp, dp), lambda hh, i: (hh, 0, 0)),
+        pl.BlockSpec((1, cp), lambda hh, i: (0, 0)),
+    ]
+    out_shape = [jax.ShapeDtypeStruct((h, tiles.m_pad, dp), dtype)]
+    out_specs = [pl.BlockSpec((None, bq, dp), lambda hh, i: (hh, i, 0))]
+    if with_key_totals:
+        out_shape.append(jax.ShapeDtypeStruct((h, tiles.q_tiles, kt, tiles.block_k), jnp.float32))
+        out_specs.append(pl.BlockSpec((None, None, kt, tiles.block_k), lambda hh, i: (hh, i, 0, 0)))
+    return pl.pallas_call(kernel, grid=(h, tiles.q_tiles), in_specs=in_specs, out_specs=out_specs,
+                          out_shape=out_shape, **call)
+
+
+def _call_tpu(kernel, tiles: Tiles, h: int, dtype, with_key_totals: bool, **call):
+    from jax.experimental.pallas import tpu as pltpu
+
+    bq, bk, kt, dp = tiles.block_q, tiles.block_k, tiles.k_tiles, tiles.d_pad
+    maps = _tpu_index_maps(kt)
+    in_specs = [
+        pl.BlockSpec((None, bq, dp), maps["q"]),
+        pl.BlockSpec((None, bk, dp), maps["k"]),
+        pl.BlockSpec((None, bk, dp), maps["v"]),
+        pl.BlockSpec((1, bk), maps["bias"]),
+    ]
+    out_shape = [jax.ShapeDtypeStruct((h, tiles.m_pad, dp), dtype)]
+    out_specs = [pl.BlockSpec((None, bq, dp), maps["out"])]
+    if with_key_totals:
+        out_shape.append(jax.ShapeDtypeStruct((h, tiles.q_tiles, kt, 1, bk), jnp.float32))
+        out_specs.append(pl.BlockSpec((None, None, None, 1, bk), maps["tot"]))
+    scratch = [pltpu.VMEM((bq, LANES), jnp.float32), pltpu.VMEM((bq, LANES), jnp.float32),
+               pltpu.VMEM((bq, dp), jnp.float32)]
+    grid_spec = pltpu.PrefetchScalarGridSpec(
+        num_scalar_prefetch=2, grid=(h, tiles.q_tiles, kt * (2 if with_key_totals else 1)),
+        in_specs=in_specs, out_specs=out_specs, scratch_shapes=scratch)
+    return pl.pallas_call(kernel, grid_spec=grid_spec, out_shape=out_shape, **call)
+
+
 @functools.partial(jax.jit, static_argnames=("block", "with_key_totals", "block_q", "block_k", "interpret",
-                                             "target", "num_warps", "num_stages", "precision"))
-def _flash_attention(q, k, v, allowed, block, with_key_totals, block_q, block_k, interpret, target,
-                     num_warps, num_stages, precision=None):
+                                             "target", "num_warps", "num_stages"))
+def _flash_attention(q, k, v, allowed, block, with_key_totals, block_q, block_k, interpret, target, num_warps,
+                     num_stages):
     del block  # the caller's reference key block; the kernel has its own tiles
     h, m, d = q.shape
     c = k.shape[1]
     if k.shape != (h, c, d) or v.shape != (h, c, d) or allowed.shape != (c,):
         raise ValueError(f"shapes q {q.shape}, k {k.shape}, v {v.shape}, allowed {allowed.shape} do not match "
                          f"q [h, m, d], k/v [h, c, d], allowed [c]")
+    tiles = plan_tiles(m, c, d, target, block_q, block_k, q.dtype)
+    precision = matmul_precision(q.dtype)
+    q = q * jnp.asarray(d ** -0.5, q.dtype)                          # as the reference scales it
     k = k.astype(q.dtype)
     v = v.astype(q.dtype)
-    tiles = plan_tiles(m, c, d, target, block_q, block_k)
     if (tiles.m_pad, tiles.d_pad) != (m, d):
         q = jnp.pad(q, ((0, 0), (0, tiles.m_pad - m), (0, tiles.d_pad - d)))
     if (tiles.c_pad, tiles.d_pad) != (c, d):
         pad = ((0, 0), (0, tiles.c_pad - c), (0, tiles.d_pad - d))
         k, v = jnp.pad(k, pad), jnp.pad(v, pad)
-    allowed_row = jnp.pad(allowed.astype(jnp.int32), (0, tiles.c_pad - c))[None, :]   # [1, c_pad]
-    if precision is None:
-        precision = lax.Precision.HIGHEST if q.dtype == jnp.float32 else lax.Precision.DEFAULT
-    kernel = functools.partial(_kernel, scale=d ** -0.5, tiles=tiles, m=m, precision=precision)
+    allowed_pad = jnp.pad(allowed, (0, tiles.c_pad - c))
+    bias = jnp.where(allowed_pad, 0.0, MASK_VALUE).astype(jnp.float32)[None, :]       # [1, c_pad]
+    idx, count = listed_tiles(allowed_pad, tiles.block_k)
 
-    in_specs = [
-        pl.BlockSpec((None, tiles.block_q, tiles.d_pad), lambda hh, i: (hh, i, 0)),
-        pl.BlockSpec((None, tiles.c_pad, tiles.d_pad), lambda hh, i: (hh, 0, 0)),
-        pl.BlockSpec((None, tiles.c_pad, tiles.d_pad), lambda hh, i: (hh, 0, 0)),
-        pl.BlockSpec((1, tiles.c_pad), lambda hh, i: (0, 0)),
-    ]
-    out_shape = [jax.ShapeDtypeStruct((h, tiles.m_pad, tiles.d_pad), q.dtype)]
-    out_specs = [pl.BlockSpec((None, tiles.block_q, tiles.d_pad), lambda hh, i: (hh, i, 0))]
-    if with_key_totals:
-        out_shape.append(jax.ShapeDtypeStruct((h, tiles.q_tiles, 1, tiles.c_pad), jnp.float32))
-        out_specs.append(pl.BlockSpec((None, None, 1, tiles.c_pad), lambda hh, i: (hh, i, 0, 0)))
-    backend = "tpu" if target == "tpu" else "gpu"
-    results = pl.pallas_call(
-        kernel,
-        grid=(h, tiles.q_tiles),
-        in_specs=in_specs,
-        out_specs=out_specs,
-        out_shape=out_shape,
-        compiler_params=None if interpret else _compiler_params(backend, num_warps, num_stages),
-        interpret=interpret,
-        name="evict3r_flash_attention",
-    )(q, k, v, allowed_row)
+    worst = kernel_cost(tiles, h, tiles.k_tiles, q.dtype.itemsize, with_key_totals)
+    call = dict(compiler_params=None if interpret else _compiler_params(tiles, num_warps, num_stages),
+                interpret=interpret, name="evict3r_flash_attention",
+                cost_estimate=pl.CostEstimate(flops=worst.flops, transcendentals=worst.transcendentals,
+                                              bytes_accessed=worst.bytes_accessed))
+    if target == "tpu":
+        kernel = functools.partial(_tpu_kernel, tiles=tiles, m=m, precision=precision,
+                                   with_key_totals=with_key_totals)
+        results = _call_tpu(kernel, tiles, h, q.dtype, with_key_totals, **call)(idx, count, q, k, v, bias)
+    else:
+        kernel = functools.partial(_gpu_kernel, tiles=tiles, m=m, precision=precision)
+        results = _call_gpu(kernel, tiles, h, q.dtype, with_key_totals, **call)(idx, count, q, k, v, bias)
     out = results[0][:, :m, :d]
     if not with_key_totals:
         return out, None
-    return out, results[1].sum((0, 1, 2))[:c] / h
+    rows = results[1].reshape(h * tiles.q_tiles, tiles.k_tiles, tiles.block_k).sum(0)   # [listed, bk]
+    rows = jnp.where((jnp.arange(tiles.k_tiles) < count[0])[:, None], rows, 0.0)         # unwritten rows: 0
+    tot = jnp.zeros((tiles.k_tiles, tiles.block_k), jnp.float32).at[idx].add(rows)
+    return out, tot.reshape(-1)[:c] / h
 
 
 def flash_attention(q, k, v, allowed, block: int | None = None, with_key_totals: bool = False, *,
                     block_q: int | None = None, block_k: int | None = None, interpret: bool | None = None,
-                    target: str | None = None, num_warps: int | None = None, num_stages: int | None = None,
-                    precision: lax.Precision | None = None):
+                    target: str | None = None, num_warps: int | None = None, num_stages: int | None = None):
     """Drop-in for ``layers.blocked_attention(q, k, v, allowed, block, with_key_totals)`` as a Pallas kernel.
 
     q [h, m, d], k and v [h, c, d] (cast to q's dtype; float32 or bfloat16), allowed [c] bool. Returns
     (out [h, m, d] in q's dtype, key totals [c] float32 or None). ``block`` (the reference's key block) is
-    accepted for the drop-in and ignored: the kernel tiles by ``block_q`` query rows and ``block_k`` keys
-    (defaults 64 and 128, clipped to the problem; see ``plan_tiles``) and pads m, c and d itself, so any m, c, d
-    work. ``interpret=None``: interpret mode exactly when the default backend is the CPU. ``target`` ("gpu" or
-    "tpu") picks the tiling rules, by default from the backend (GPU rules on CPU). ``num_warps``/``num_stages``
-    are Triton's (defaults 4 and 2). ``precision`` of both dots: by default HIGHEST for float32 inputs (IEEE
-    float32 on GPU, the reference's parity precision; ``lax.Precision.DEFAULT`` gives TF32) and DEFAULT for
-    bf16. Differentiation is not supported (inference only).
+    accepted for the drop-in and ignored: the kernel tiles by ``block_q`` query rows and ``block_k`` keys (see
+    ``plan_tiles``: 64 x 128 on GPU, 128 x 512 on TPU, clipped to the problem) and pads m, c and d itself, so any
+    m, c, d work. ``interpret=None``: interpret mode exactly when the default backend is the CPU. ``target``
+    ("gpu" or "tpu") picks the kernel and its tiling, by default from the backend (the GPU kernel on CPU).
+    ``num_warps``/``num_stages`` are Triton's (defaults ``num_warps_for(tiles)`` and 2). The dots run at
+    ``layers.matmul_precision(q.dtype)``, as the reference's. Differentiation is not supported (inference only).
     """
     backend = jax.default_backend()
     if interpret is None:
         interpret = backend == "cpu"
     if target is None:
-        target = _target_of(backend)
+        target = "tpu" if backend == "tpu" else "gpu"
     if not interpret and backend == "cpu":
         raise ValueError("the compiled kernel needs a GPU or TPU backend; use interpret=True on CPU")
     return _flash_attention(q, k, v, allowed, block, bool(with_key_totals), block_q, block_k, bool(interpret),
-                            target, num_warps, num_stages, precision)
+                            target, num_warps, num_stages)

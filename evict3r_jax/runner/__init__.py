@@ -40,8 +40,8 @@ from evict3r_jax import config as config_lib  # noqa: F401 - runner.config_lib, 
 from evict3r_jax import io as eio  # noqa: F401
 from evict3r_jax.runner.models import (DEFAULT_CONVERT_PRESET, DEFAULT_RANDOM_PRESET, NOT_THE_RELEASED_CHECKPOINT,
                                        RANDOM_WEIGHTS_WARNING, SHIPPED_WEIGHTS, TORCH_SUFFIXES, LoadedModel,
-                                       convert_checkpoint, convert_torch_checkpoint, load_model, pretrained_note,
-                                       resolve_config, shipped_preset, uses_shipped_weights)
+                                       convert_checkpoint, load_model, pretrained_note, resolve_config,
+                                       shipped_preset, shipped_weights)
 from evict3r_jax.runner.options import (CAMERA_MODES, DEFAULT_CACHE_DIR, DEFAULT_CONF_PERCENTILE, DEFAULT_MAX_POINTS,
                                         DEFAULT_POLICY, SUPPORTED_DTYPES, RunError, RunOptions, policy_for)
 from evict3r_jax.runner.outputs import (DEPTH_DIR, EXAMPLE_INPUT_DIR, FRAMES_DIR, INTRINSICS_JSON, POINTS_PLY,

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import errno
 import logging
 import resource
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -16,6 +18,7 @@ from typing import Any, Callable
 import numpy as np
 
 from evict3r_jax import io as eio
+from evict3r_jax.runner.options import RunError
 
 logger = logging.getLogger("evict3r_jax.runner")
 
@@ -23,6 +26,44 @@ logger = logging.getLogger("evict3r_jax.runner")
 FRAMES_DIR, DEPTH_DIR, EXAMPLE_INPUT_DIR = "frames", "depth", "input"
 POINTS_PLY, TRAJECTORY_TUM, INTRINSICS_JSON, SCENE_GLB, SUMMARY_JSON = (
     "points.ply", "trajectory_tum.txt", "intrinsics.json", "scene.glb", "summary.json")
+# Everything a run writes into DIR (runner.tracking's files and runner.resume's folder included): what makes
+# DIR "another run's folder", and what --overwrite clears (the user's other files there are left alone).
+RUN_OUTPUTS = (FRAMES_DIR, DEPTH_DIR, POINTS_PLY, TRAJECTORY_TUM, INTRINSICS_JSON, SCENE_GLB, SUMMARY_JSON,
+               "tracks.npz", "tracks.png", "resume")
+
+
+def earlier_outputs(out_dir: Path, names=RUN_OUTPUTS) -> list[Path]:
+    """The outputs of an earlier run in ``out_dir`` (an empty frames/ or depth/ folder counts as none)."""
+    found = []
+    for name in names:
+        path = out_dir / name
+        if path.is_dir() and not path.is_symlink():
+            if any(path.iterdir()):
+                found.append(path)
+        elif path.exists() or path.is_symlink():
+            found.append(path)
+    return found
+
+
+def refuse_earlier_run(out_dir: Path, overwrite: bool, names=RUN_OUTPUTS) -> list[Path]:
+    """RunError naming ``out_dir`` when it holds another run's outputs and ``overwrite`` is not given; returns
+    those outputs (what ``clear_outputs`` removes with ``overwrite``)."""
+    found = earlier_outputs(out_dir, names) if out_dir.is_dir() else []
+    if found and not overwrite:
+        shown = ", ".join(p.name + ("/" if p.is_dir() else "") for p in found[:4])
+        raise RunError(f"option --out {out_dir}: holds another run's outputs ({shown}{', ...' if len(found) > 4 else ''}); "
+                       f"pass --overwrite to replace them, or --resume {out_dir} to continue a run saved with "
+                       "--checkpoint-every")
+    return found
+
+
+def clear_outputs(found: list[Path]) -> None:
+    """Remove an earlier run's outputs (``refuse_earlier_run``'s list), so that two runs never mix."""
+    for path in found:
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        else:
+            path.unlink(missing_ok=True)
 
 
 @dataclass
@@ -101,6 +142,8 @@ class Writer:
 def write_frame(out_dir: Path, name: str, frame, outputs: dict) -> FrameRecord:
     start = time.perf_counter()
     npz = out_dir / FRAMES_DIR / f"{name}.npz"
+    if not npz.parent.is_dir():  # the writers would create it again, holding only the frames from here on
+        raise OutputFolderGone(errno.ENOENT, "the output folder was removed during the run", str(npz.parent))
     eio.write_frame_npz(npz, **{key: outputs[key] for key in eio.FRAME_NPZ_KEYS}, image=frame.image)
     if "track" in outputs:  # run --track
         from evict3r_jax.runner import tracking
@@ -110,6 +153,10 @@ def write_frame(out_dir: Path, name: str, frame, outputs: dict) -> FrameRecord:
     return FrameRecord(frame.index, frame.source_index, name, npz,
                        np.asarray(outputs["extrinsic"], np.float64), np.asarray(outputs["intrinsic"], np.float64),
                        (time.perf_counter() - start) * 1e3)
+
+
+class OutputFolderGone(OSError):
+    """The output folder (or its frames/ folder) disappeared while the run wrote into it."""
 
 
 @dataclass

@@ -28,8 +28,9 @@ from evict3r_jax import hardware
 from evict3r_jax import io as eio
 from evict3r_jax.runner import outputs as out
 from evict3r_jax.runner import resume as resume_lib
-from evict3r_jax.runner.models import LoadedModel, load_model, resolve_config, uses_shipped_weights
-from evict3r_jax.runner.options import OUTPUT_ONLY_OPTIONS, RunError, RunOptions, check_options, point_filter
+from evict3r_jax.runner.models import LoadedModel, load_model, resolve_config, shipped_weights
+from evict3r_jax.runner.options import (OUTPUT_ONLY_OPTIONS, RunError, RunOptions, check_options, point_filter,
+                                        resolve_options)
 from evict3r_jax.runner.plan import (CachePlan, OpenedInput, cache_bytes_by_part, describe_cache, open_input,
                                      plan_cache, tree_bytes)
 
@@ -97,18 +98,23 @@ class StreamResult:
 
 
 def set_up(input: str | os.PathLike, out_dir: str | os.PathLike, options: RunOptions,
-           model: LoadedModel | None = None, example: dict | None = None, expect: dict | None = None) -> Run:
+           model: LoadedModel | None = None, example: dict | None = None, expect: dict | None = None,
+           overwrite: bool = False) -> Run:
     """Check the options, open the input, plan the cache, load the model; then create ``out_dir`` and write
     summary.json with ``"completed": false``. ``expect``: a resume point's identity, refused (before anything
-    is written) when the input or the model differs."""
+    is written) when the input or the model differs. An ``out_dir`` holding another run's outputs is refused
+    unless ``overwrite``, which removes them once everything else is checked (never when resuming)."""
     started_at = time.time()
     check_options(options)
+    options = resolve_options(options)
     out_dir = Path(out_dir).expanduser()
     if out_dir.exists() and not out_dir.is_dir():
         raise RunError(f"option --out: {out_dir} exists and is not a directory")
+    earlier = [] if expect is not None else out.refuse_earlier_run(out_dir, overwrite)
     opened = open_input(input, options)
     cfg, cfg_name = ((model.cfg, model.config_name) if model is not None
-                     else resolve_config(options.checkpoint, options.preset, options.random_weights))
+                     else resolve_config(options.checkpoint, options.preset, options.random_weights,
+                                         track=options.track is not None))
     track_points = None
     if options.track is not None:
         from evict3r_jax.runner import tracking
@@ -116,12 +122,18 @@ def set_up(input: str | os.PathLike, out_dir: str | os.PathLike, options: RunOpt
         tracking.check_model(cfg, cfg_name)
         track_points = tracking.query_points(options.track, opened.image_size)
     plan, abstract_state = plan_cache(opened, options, cfg)
+    if plan.memory is not None:  # the plan before streaming: parameters, cache, temporaries, total, the limit
+        print(plan.memory.describe(), file=sys.stderr, flush=True)
     loaded = model if model is not None else load_model(options.checkpoint, options.preset, options.cache_dir,
-                                                        options.seed, options.random_weights)
+                                                        options.seed, options.random_weights,
+                                                        track=options.track is not None)
     _hint_trained_size(loaded, opened.image_size)
     run = Run(out_dir, opened, plan, abstract_state, loaded, {}, started_at, example, track_points)
     if expect is not None:
         _refuse_other_identity(out_dir, expect, run.identity())
+    if earlier:
+        logger.warning("--overwrite: removing the earlier run's outputs in %s", out_dir)
+        out.clear_outputs(earlier)
     (out_dir / out.FRAMES_DIR).mkdir(parents=True, exist_ok=True)
     (out_dir / out.DEPTH_DIR).mkdir(parents=True, exist_ok=True)
     run.summary = start_summary(run)
@@ -146,6 +158,8 @@ def _hint_trained_size(loaded: LoadedModel, image_size) -> None:
 
 def start_summary(run: Run) -> dict:
     import jax
+
+    from evict3r_jax import doctor
 
     o, opened, loaded, cfg = run.plan.options, run.opened, run.loaded, run.loaded.cfg
     width, height = opened.image_size
@@ -176,7 +190,7 @@ def start_summary(run: Run) -> dict:
             "policy": run.plan.policy, "budget": o.budget, "temp": o.temp, "window": o.window,
             "headroom": o.headroom,
             "parameters": int(sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(loaded.params))),
-            "parameter_bytes": tree_bytes(loaded.params), "conversion": loaded.conversion,
+            "parameter_bytes": tree_bytes(loaded.params), "conversion": loaded.conversion, "hub": loaded.hub,
             "config": dataclasses.asdict(cfg),
         },
         "cache": {
@@ -185,8 +199,10 @@ def start_summary(run: Run) -> dict:
             "capacity_tokens_per_layer": int(run.abstract_state.kv.valid.shape[-1]),
             "bytes": cache_bytes_by_part(run.abstract_state),
         },
+        **({"memory_plan": run.plan.memory.as_dict()} if run.plan.memory is not None else {}),
         **({"track": _track_summary(o, run.track_points)} if run.track_points is not None else {}),
         "device": {"platform": device.platform, "name": str(device), "kind": getattr(device, "device_kind", None)},
+        "attention": doctor.run_entry(o.dtype),  # the kernel of each use, and those that fell back to XLA
         "versions": {"python": platform.python_version(), "jax": jax.__version__, "numpy": np.__version__},
         "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(run.started_at)),
     }
@@ -206,6 +222,21 @@ def _device_params(loaded: LoadedModel, dtype: str, device):
 
     params = jax.device_put(loaded.params, device)
     return model_lib.cast_params(params, jnp.bfloat16) if dtype == "bfloat16" else params
+
+
+def _allocate(run: Run, start: StreamStart, device):
+    """The parameters on the device and the stream state; MemoryError saying how large the cache is when either
+    does not fit (the message a user acts on: a smaller budget or capacity)."""
+    try:
+        params = _device_params(run.loaded, run.plan.options.dtype, device)
+        return params, (start.state if start.state is not None else run.plan.make_state())
+    except Exception as error:  # noqa: BLE001 - XLA reports an allocation failure as RESOURCE_EXHAUSTED
+        if not isinstance(error, MemoryError) and "RESOURCE_EXHAUSTED" not in str(error):
+            raise
+        cache_mib = tree_bytes(run.abstract_state) / 2**20
+        raise MemoryError(f"out of memory allocating the model and the stream state on {device} (the cache "
+                          f"alone is {cache_mib:.0f} MiB): pass a smaller --budget or --capacity-frames "
+                          f"({type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''})") from error
 
 
 def _progress_bar(total, initial: int, enabled: bool):
@@ -244,8 +275,7 @@ def stream(run: Run, start: StreamStart | None = None, progress: bool = True,
     bar = _progress_bar(run.opened.n_frames, first, progress)
     try:
         device = jax.devices()[0]
-        params = _device_params(run.loaded, o.dtype, device)
-        state = start.state if start.state is not None else plan.make_state()
+        params, state = _allocate(run, start, device)
         run.summary["cache"]["bytes"] = cache_bytes_by_part(state)
         run.summary["cache"]["camera_capacity_frames"] = int(state.camera.valid.shape[-1]) // cfg.camera_iterations
         tracker = None
@@ -349,9 +379,14 @@ def finish(run: Run, result: StreamResult) -> dict:
         resume_lib.remove_points(run.out_dir)
     conf_percentile, conf_threshold = point_filter(run.plan.options)
     o = run.plan.options
-    out.write_finals(run.out_dir, done, summary, run.opened.image_size, conf_percentile, conf_threshold,
-                     o.max_points, o.glb)
-    if run.track_points is not None and done:
+    folder_gone = not (run.out_dir / out.FRAMES_DIR).is_dir()  # writing the finals would make a new, empty one
+    if folder_gone:
+        logger.error("the output folder %s was removed during the run: nothing more is written", run.out_dir)
+        summary["outputs"] = {}
+    else:
+        out.write_finals(run.out_dir, done, summary, run.opened.image_size, conf_percentile, conf_threshold,
+                         o.max_points, o.glb)
+    if run.track_points is not None and done and not folder_gone:
         from evict3r_jax.runner import tracking
 
         try:
@@ -368,7 +403,13 @@ def finish(run: Run, result: StreamResult) -> dict:
             summary.setdefault("output_errors", []).append(f"example_metrics: {type(failure).__name__}: {failure}")
     out.finish_summary(summary, done, result.latencies, result.read_ms, result.totals, result.compile_s,
                        jax.devices()[0], run.started_at, run.out_dir)
-    eio.write_json(run.out_dir / out.SUMMARY_JSON, summary)
+    try:  # atomic: a full disk keeps the summary written at the start ("completed": false), never half a file
+        if not folder_gone:
+            eio.write_json(run.out_dir / out.SUMMARY_JSON, summary)
+    except OSError as failure:
+        logger.error("could not write %s: %s", run.out_dir / out.SUMMARY_JSON, failure.strerror or failure)
+        summary["outputs"].pop("summary", None)  # what the CLI's last line lists as kept
+        error = error or failure
     if error is not None:
         error.summary = summary
         raise error
@@ -384,7 +425,7 @@ def _error_text(error: BaseException) -> str:
 
 def run_stream_to_dir(input: str | os.PathLike, out_dir: str | os.PathLike, *, model: LoadedModel | None = None,
                       progress: bool = True, checkpoint_every: int | None = None, example: dict | None = None,
-                      on_frame=None, **options) -> dict:
+                      on_frame=None, overwrite: bool = False, **options) -> dict:
     """Stream ``input`` (a folder of images, a glob, an image or a video) into ``out_dir``; returns the summary.
 
     options: the fields of ``RunOptions`` (checkpoint, preset, size, policy, budget, ...).
@@ -392,6 +433,7 @@ def run_stream_to_dir(input: str | os.PathLike, out_dir: str | os.PathLike, *, m
     checkpoint_every: save a resume point every this many frames (``resume_stream`` continues from it).
     example: for ``run_example``: what to record about the generated input.
     on_frame: a per-frame hook, as ``stream``'s (e.g. ``viewer.LiveView("scene.rrd")``).
+    overwrite: replace the outputs of an earlier run in ``out_dir`` (without it such a folder is refused).
     See the package docstring for what is written and what happens when the stream stops early.
     """
     if checkpoint_every is not None and (int(checkpoint_every) != checkpoint_every or checkpoint_every < 1):
@@ -399,7 +441,7 @@ def run_stream_to_dir(input: str | os.PathLike, out_dir: str | os.PathLike, *, m
     if checkpoint_every is not None and options.get("track") is not None:
         raise RunError("option --track: resume points do not hold the tracker's state yet; leave out "
                        "--checkpoint-every to track")
-    run = set_up(input, out_dir, RunOptions(**options), model, example)
+    run = set_up(input, out_dir, RunOptions(**options), model, example, overwrite=overwrite)
     return finish(run, stream(run, progress=progress, checkpoint_every=checkpoint_every, on_frame=on_frame))
 
 
@@ -460,14 +502,14 @@ def example_size(size: int = eio.DEFAULT_TARGET_SIZE) -> tuple[int, int]:
 
 
 def example_run_size(model: LoadedModel | None = None, checkpoint=None, preset: str | None = None,
-                     random_weights: bool = False) -> int:
+                     random_weights: bool = False, track: bool = False) -> int:
     """The example's default width: the shipped weights' training width (112) when they are used, else 518."""
     from evict3r_jax import pretrained
 
     if model is not None:
         name = model.pretrained
     else:
-        name = pretrained.DEFAULT_NAME if uses_shipped_weights(checkpoint, preset, random_weights) else None
+        name = shipped_weights(checkpoint, preset, random_weights, track)
     return pretrained.image_size(name)[0] if name is not None else eio.DEFAULT_TARGET_SIZE
 
 
@@ -519,7 +561,8 @@ def prepare_example(out_dir: str | os.PathLike, n_frames: int = 16, size: int = 
     }
 
 
-def run_example(out_dir: str | os.PathLike, n_frames: int = 16, size: int | None = None, **kwargs) -> dict:
+def run_example(out_dir: str | os.PathLike, n_frames: int = 16, size: int | None = None, overwrite: bool = False,
+                **kwargs) -> dict:
     """Write the example into ``out_dir/input`` and stream it into ``out_dir`` (kwargs as run_stream_to_dir); the
     summary's ``example_metrics`` scores the run against the example's ground truth.
 
@@ -531,8 +574,13 @@ def run_example(out_dir: str | os.PathLike, n_frames: int = 16, size: int | None
         raise RunError(f"option --out: {out_dir} exists and is not a directory")
     if size is None:
         size = example_run_size(kwargs.get("model"), kwargs.get("checkpoint"), kwargs.get("preset"),
-                                bool(kwargs.get("random_weights")))
+                                bool(kwargs.get("random_weights")), kwargs.get("track") is not None)
     fields = {f.name for f in dataclasses.fields(RunOptions)}
     check_options(RunOptions(**{k: v for k, v in kwargs.items() if k in fields}, size=size))  # before writing
+    if kwargs.get("model") is None:  # the weights' options too (a preset without shipped weights, a bad hf: name)
+        resolve_config(kwargs.get("checkpoint"), kwargs.get("preset"), bool(kwargs.get("random_weights")),
+                       track=kwargs.get("track") is not None)
+    earlier = out.refuse_earlier_run(out_dir, overwrite, (*out.RUN_OUTPUTS, out.EXAMPLE_INPUT_DIR))
+    out.clear_outputs(earlier)
     info = prepare_example(out_dir, n_frames, size)
     return run_stream_to_dir(info["folder"], out_dir, size=size, example=info, **kwargs)

@@ -58,6 +58,7 @@ class CachePlan:
     options: RunOptions
     image_size: tuple[int, int]
     n_frames: int | None
+    memory: Any = None                 # the runner.memory.MemoryPlan of --memory / --budget auto, else None
 
     def make_state(self):
         """A fresh, empty stream state (call under ``jax.eval_shape`` for its shapes only)."""
@@ -115,6 +116,11 @@ def plan_cache(opened: OpenedInput, options: RunOptions, cfg: config_lib.ModelCo
 
     from evict3r_jax import model as model_lib
 
+    from evict3r_jax.runner.options import AUTO_BUDGET
+
+    if options.budget == AUTO_BUDGET:
+        plan = fitted_plan(opened, options, cfg)
+        return plan, jax.eval_shape(plan.make_state)
     policy = policy_for(options.policy, options.budget)
     budget = _budget(policy, options.budget, opened.n_frames)
     capacity_frames = _capacity_frames(policy, options.capacity_frames, opened)
@@ -133,6 +139,41 @@ def plan_cache(opened: OpenedInput, options: RunOptions, cfg: config_lib.ModelCo
         raise RunError(f"option --capacity-frames {capacity_frames}: the cache needs {gib(needed)} "
                        f"(plus {gib(weights)} of weights), more than the {gib(limit)} {where}")
     return plan, abstract_state
+
+
+def fitted_plan(opened: OpenedInput, options: RunOptions, cfg: config_lib.ModelConfig) -> CachePlan:
+    """The plan of the largest eviction budget whose compiled step fits ``options.memory`` (default: the device's
+    free memory less a margin), with its ``runner.memory.MemoryPlan``; its options name that budget in tokens, so
+    a resume repeats it exactly."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from evict3r_jax import model as model_lib
+    from evict3r_jax.runner import memory
+    from evict3r_jax.runner.pipeline import jitted_step
+
+    policy = policy_for(options.policy, options.budget)
+    if options.memory is not None:
+        limit, where = memory.parse_memory(options.memory), f"--memory {options.memory}"
+    else:
+        limit, where = memory.auto_limit(jax.devices()[0])
+
+    def plan_for(budget: str) -> CachePlan:
+        resolved = dataclasses.replace(options, budget=budget, memory=None)
+        return CachePlan(cfg, policy, _budget(policy, budget, opened.n_frames), None, resolved, opened.image_size,
+                         opened.n_frames)
+
+    params = model_lib.abstract_params(cfg)
+    if options.dtype == "bfloat16":
+        params = jax.eval_shape(lambda p: model_lib.cast_params(p, jnp.bfloat16), params)
+    width, height = opened.image_size
+    frame = jax.ShapeDtypeStruct((height, width, 3), jnp.float32)
+    lowest = memory.protected_tokens(cfg.tokens_per_frame(height, width), options.window)
+    plan, memory_plan = memory.fit_run_budget(plan_for, jitted_step(cfg, options.camera_mode, policy), params,
+                                              frame, limit, where, lowest, options.dtype, options.size)
+    return dataclasses.replace(plan, memory=memory_plan)
 
 
 def memory_limit(device) -> tuple[int | None, str]:

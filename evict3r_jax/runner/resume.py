@@ -19,6 +19,7 @@ import tempfile
 from pathlib import Path
 
 from evict3r_jax.runner.options import RunError, RunOptions, option_flag
+from weights_convert.checkpoint import CheckpointDamaged, check_manifest, damage_message, is_damage, write_manifest
 
 RESUME_DIR, STATE_DIR, RECORD_FILE = "resume", "state", "resume.json"
 POINT_PREFIX, STAGING_PREFIX = "frame_", ".staging-"
@@ -53,6 +54,7 @@ def save_point(out_dir: Path, state, record: dict) -> Path:
     try:
         with ocp.StandardCheckpointer() as checkpointer:
             checkpointer.save(staging / STATE_DIR, state)
+        write_manifest(staging / STATE_DIR)
         (staging / RECORD_FILE).write_text(json.dumps({"version": FORMAT_VERSION, **record}, indent=1))
         if destination.exists():
             shutil.rmtree(destination)
@@ -72,7 +74,10 @@ def _remove_staging(folder: Path) -> None:
 
 
 def read_record(point: Path) -> dict:
-    record = json.loads((point / RECORD_FILE).read_text())
+    try:
+        record = json.loads((point / RECORD_FILE).read_text())
+    except (OSError, ValueError) as error:
+        raise RunError(f"resume point {point} is damaged: {RECORD_FILE} is unreadable ({error})") from None
     if record.get("version") != FORMAT_VERSION:
         raise RunError(f"resume point {point} has format {record.get('version')}, this version reads "
                        f"{FORMAT_VERSION}")
@@ -88,9 +93,15 @@ def load_state(point: Path, abstract_state):
     target = jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=device),
                                     abstract_state)
     try:
+        check_manifest(point / STATE_DIR, what="resume point")
+    except CheckpointDamaged as error:
+        raise RunError(f"{error}; an older point is gone, so start again (--overwrite)") from None
+    try:
         with ocp.StandardCheckpointer() as checkpointer:
             return checkpointer.restore((point / STATE_DIR).absolute(), target)
     except Exception as error:  # orbax reports a shape or tree mismatch with many types
+        if is_damage(error):
+            raise RunError(damage_message("resume point", point, error)) from error
         raise RunError(f"resume point {point} does not match this run's state ({type(error).__name__}: "
                        f"{error})") from error
 

@@ -82,8 +82,9 @@ def query_points(spec: str, image_size: tuple[int, int]) -> np.ndarray:
 
 def check_model(cfg, config_name: str) -> None:
     if not cfg.with_track_head:
-        raise RunError(f"option --track: the model ({config_name}) has no track head; use a checkpoint with one "
-                       "(StreamVGGT's carries it) or, with random weights, --preset tiny_track")
+        raise RunError(f"option --track: the model ({config_name}) has no track head; leave out --preset for the "
+                       "shipped one (small_scenes_track), use a checkpoint with one (StreamVGGT's carries it) or, "
+                       "for random weights, --random-weights --preset tiny_track")
 
 
 @dataclass

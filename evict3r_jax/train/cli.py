@@ -11,7 +11,11 @@ import logging
 import sys
 from typing import Sequence
 
+from evict3r_jax.runner.options import number_type
 from evict3r_jax.train import trainer
+
+COUNT, STEPS = number_type(int, minimum=1), number_type(int, minimum=0)
+WEIGHT = number_type(float, minimum=0)
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -47,29 +51,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default=d.preset, help="model preset (default %(default)s)")
     p.add_argument("--init", default=None, help="start from this .npz or converted checkpoint directory")
     p.add_argument("--out", default=d.out, help="run directory: checkpoints/, metrics.jsonl (default %(default)s)")
-    p.add_argument("--steps", type=int, default=d.steps)
-    p.add_argument("--batch", type=int, default=d.batch, help="sequences per step")
-    p.add_argument("--frames", type=int, default=d.frames, help="frames per sequence")
+    p.add_argument("--steps", type=COUNT, default=d.steps)
+    p.add_argument("--batch", type=COUNT, default=d.batch, help="sequences per step")
+    p.add_argument("--frames", type=COUNT, default=d.frames, help="frames per sequence")
     p.add_argument("--size", type=_size, default=d.size, help="WIDTH,HEIGHT, multiples of 14 (default 112,84)")
     p.add_argument("--span", type=_span, default=d.span,
                    help="MIN,MAX part of the camera path per clip, drawn log-uniformly (default: 0.2 to 0.6 uniform)")
-    p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate")
-    p.add_argument("--min-lr-ratio", type=float, default=d.min_lr_ratio)
-    p.add_argument("--warmup", type=int, default=d.warmup, help="linear warmup steps")
-    p.add_argument("--weight-decay", type=float, default=d.weight_decay)
-    p.add_argument("--clip-norm", type=float, default=d.clip_norm, help="global gradient-norm clip")
-    p.add_argument("--scale-anchor", type=float, default=d.scale_anchor,
+    p.add_argument("--lr", type=number_type(float, above=0), default=d.lr, help="peak learning rate")
+    p.add_argument("--min-lr-ratio", type=number_type(float, minimum=0, maximum=1), default=d.min_lr_ratio)
+    p.add_argument("--warmup", type=STEPS, default=d.warmup, help="linear warmup steps")
+    p.add_argument("--weight-decay", type=WEIGHT, default=d.weight_decay)
+    p.add_argument("--clip-norm", type=number_type(float, above=0), default=d.clip_norm, help="global gradient-norm clip")
+    p.add_argument("--scale-anchor", type=WEIGHT, default=d.scale_anchor,
                    help="weight of the scale anchor on predicted depth/points (0 = upstream's loss exactly)")
     p.add_argument("--no-fit", action="store_true",
                    help="regress the normalised targets directly instead of upstream's scale-and-shift fit")
-    p.add_argument("--camera-weight", type=float, default=d.camera_weight,
+    p.add_argument("--camera-weight", type=WEIGHT, default=d.camera_weight,
                    help="weight of the camera loss term (default %(default)s, upstream's)")
     p.add_argument("--freeze", default="", help=f"comma-separated groups {sorted(trainer.FREEZE_GROUPS)} "
                                                 "or params-tree prefixes that get no update")
     p.add_argument("--seed", type=int, default=d.seed, help="init and data seed")
-    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
-    p.add_argument("--log-every", type=int, default=d.log_every)
-    p.add_argument("--stop-at", type=int, default=None,
+    p.add_argument("--checkpoint-every", type=COUNT, default=d.checkpoint_every)
+    p.add_argument("--log-every", type=COUNT, default=d.log_every)
+    p.add_argument("--stop-at", type=COUNT, default=None,
                    help="end this invocation after that step, with a checkpoint (rerun to go on)")
     p.add_argument("--no-progress", action="store_true")
     return p

@@ -60,7 +60,9 @@ def check_outputs(results, out_dir, task_slug, methods, groups, metric_keys, tim
     assert all(int(row["kv_used_bytes"]) <= int(row["kv_alloc_bytes"]) for row in detail)
 
     text = (out_dir / f"{task_slug}.md").read_text()
-    assert "RANDOM WEIGHTS" in text
+    assert ("RANDOM WEIGHTS" in text) == bool(results["model"].get("random_weights"))   # which weights made it
+    if results["model"].get("pretrained"):
+        assert "the shipped weights" in text
     header = next(line for line in text.splitlines() if line.startswith("| method |"))
     for group in groups:
         assert f"| {group} " in header or f" {group} " in header
@@ -112,7 +114,7 @@ def test_pose_via_main_on_generated_fake_data(tmp_path, capsys):
                         "--budgets", "1.0", "--log-level", "warning"])
     captured = capsys.readouterr()
     assert code == 0, captured.err
-    assert "RANDOM WEIGHTS" in captured.err
+    assert "weights: the shipped small_scenes" in captured.err   # no --checkpoint: the shipped weights, said so
     assert (out / "fake_data" / "tum").is_dir() and (out / "fake_data" / "neural_rgbd").is_dir()
     results = json.loads((out / "pose.json").read_text())
     methods = ["full cache", "evict3r@1.0"]

@@ -278,7 +278,7 @@ def make_images(torch, seed, B, S, H, W):
 # --------------------------------------------------------------------------------------------
 
 def to_np(t):
-    return t.detach().to("cpu").contiguous().numpy().astype(np.float32)
+    return t.detach().to("cpu").float().contiguous().numpy()  # float() first: numpy has no bf16 (autocast runs)
 
 
 class Recorder:
