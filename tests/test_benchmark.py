@@ -91,6 +91,7 @@ def test_flop_count_walks_scans_conds_and_custom_vmap():
         assert sum(op.flops * m_ for op, m_ in ops.items()) == 3 * 2 * h * m * c * d
 
 
+@pytest.mark.slow  # heavy; run with -m slow
 def test_breakdown_jax_only_prints_every_component(capsys, tmp_path):
     out = tmp_path / "breakdown.json"
     assert benchmark.main(["--preset", "tiny", "--height", "28", "--width", "42", "--frames", "3", "--breakdown",

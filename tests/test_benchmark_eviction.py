@@ -57,6 +57,7 @@ def test_eviction_benchmark_prints_tables_with_sane_numbers(capsys, tmp_path):
     assert f"| none | - | {FRAMES * n} | {FRAMES} |" in text and "| 1.00 | " in text
 
 
+@pytest.mark.slow  # heavy; run with -m slow
 def test_eviction_benchmark_in_bf16_halves_the_kv_bytes(capsys, tmp_path):
     out = tmp_path / "bench.json"
     assert be.main(["--preset", "tiny", "--height", str(H), "--width", str(W), "--frames", "2", "--p", str(P),
@@ -104,6 +105,7 @@ def test_official_comparison_runs(capsys, tmp_path):
             assert lt == lj
 
 
+@pytest.mark.slow  # heavy; run with -m slow
 def test_sweep_table_compares_one_program_with_each_budget_alone(capsys, tmp_path):
     out = tmp_path / "bench.json"
     assert be.main(["--preset", "tiny", "--height", str(H), "--width", str(W), "--frames", "4", "--p", "0.5,0.3",

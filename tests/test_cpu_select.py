@@ -28,7 +28,7 @@ def _case(rng, layers, slots, ties):
     return valid, order, rank_class, priority, target
 
 
-@pytest.mark.parametrize("ties", [True, False])
+@pytest.mark.parametrize("ties", [True, pytest.param(False, marks=pytest.mark.slow)])
 def test_selection_keeps_the_sorts_set(ties):
     rng = np.random.default_rng(7 if ties else 8)
     for _ in range(60):

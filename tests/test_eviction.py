@@ -164,7 +164,7 @@ def test_static_capacity_clipping_is_reported():
 
 
 # ------------------------------------------------------------------------------------------- sweeps
-@pytest.mark.parametrize("layout", ["stacked", "members"])
+@pytest.mark.parametrize("layout", ["stacked", pytest.param("members", marks=pytest.mark.slow)])
 def test_sweep_over_budgets_equals_a_loop_and_compiles_once_over_20_frames(layout):
     """Both layouts (vmapped at the largest capacity; members at their own) keep what each budget alone keeps."""
     cfg, params = tiny()
@@ -190,6 +190,7 @@ def test_sweep_over_budgets_equals_a_loop_and_compiles_once_over_20_frames(layou
     assert kept.tolist() == sorted(kept.tolist())  # bigger budgets keep more
 
 
+@pytest.mark.slow  # heavy; run with -m slow
 def test_every_policy_in_one_program():
     cfg, params = tiny()
     policies = ["none", "evict3r", "uniform", "h2o", "random", "window"]
@@ -293,3 +294,47 @@ print("OK")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     res = subprocess.run([sys.executable, "-c", code], env=env, cwd=root, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "OK" in res.stdout, res.stderr[-3000:]
+
+
+# ------------------------------------------------------------------------------------------- properties
+@settings(max_examples=80, deadline=None)
+@given(data=st.data())
+def test_layer_targets_hold_the_floor_and_never_exceed_the_budget(data):
+    """targets_above_floor: each layer gets at least its floor and at most what it holds; the targets sum to the
+    budget (less one token per layer of rounding) whenever the layers hold more than it, to all they hold
+    otherwise."""
+    layers_ = 4
+    floor = np.array(data.draw(st.lists(st.integers(0, 50), min_size=layers_, max_size=layers_)))
+    demand = floor + np.array(data.draw(st.lists(st.integers(0, 300), min_size=layers_, max_size=layers_)))
+    budget = data.draw(st.integers(int(floor.sum()), int(demand.sum()) + 100))
+    weights = np.array(data.draw(st.lists(st.floats(0.01, 1.0), min_size=layers_, max_size=layers_)))
+    weights = (weights / weights.sum()).astype(np.float32)
+    targets = np.asarray(eviction.targets_above_floor(jnp.asarray(floor, jnp.int32), jnp.asarray(demand, jnp.int32),
+                                                      jnp.float32(budget), jnp.asarray(weights)))
+    assert (targets >= floor).all() and (targets <= demand).all()
+    assert targets.sum() <= budget
+    if budget >= demand.sum():
+        assert (targets == demand).all()          # a budget covering every token evicts nothing
+    else:
+        assert targets.sum() >= budget - layers_  # the whole budget is handed out, up to rounding
+
+
+@pytest.mark.slow  # a compile per drawn shape
+@settings(max_examples=8, deadline=None)
+@given(policy=st.sampled_from(["evict3r", "uniform", "h2o", "window"]), budget_frames=st.integers(3, 6),
+       headroom=st.sampled_from([1.0, 1.5, 2.0]), window=st.integers(0, 1), length=st.integers(4, 9))
+def test_streams_keep_the_budget_frame_0_and_the_window(policy, budget_frames, headroom, window, length):
+    cfg, params = tiny()
+    state = stream.init_state(cfg, HW, policy=policy, budget=Budget.tokens(budget_frames * N), window=window,
+                              headroom=headroom)
+    step_fn = stream.make_step(cfg, policy=policy)
+    for i, f in enumerate(frames(length)):
+        out, state = step_fn(params, state, jnp.asarray(f))
+        kept = np.asarray(out["stats"]["valid_tokens"])
+        assert kept.sum() <= cfg.depth * budget_frames * N          # the total budget is a hard bound
+        ids = retained(state)
+        for l in range(cfg.depth):
+            assert len(ids[l]) == len(set(ids[l]))                   # no token held twice
+            assert set(range(N)) <= set(ids[l])                      # frame 0 never leaves
+            if window and policy in ("evict3r", "uniform"):
+                assert set(range(i * N, (i + 1) * N)) <= set(ids[l])  # the protected window stays

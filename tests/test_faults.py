@@ -256,3 +256,30 @@ def test_resume_and_overwrite_together_are_refused(capsys, tmp_path):
     with pytest.raises(SystemExit) as exit_info:
         cli.main(["run", "--resume", str(tmp_path), "--overwrite"])
     assert exit_info.value.code == 2 and "give one of them" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("damage", [pytest.param("removed", marks=pytest.mark.slow), "truncated"])  # a process each
+def test_a_damaged_checkpoint_is_told_from_another_config_in_one_line(tmp_path, damage):
+    """A data file of a converted checkpoint removed or cut short: "damaged", naming the file, in a fresh
+    process (what orbax's and TensorStore's threads print at exit is seen too)."""
+    from evict3r_jax import config, model
+    from weights_convert.checkpoint import save_checkpoint
+
+    cfg = config.tiny()
+    ckpt = save_checkpoint(tmp_path / "ckpt", model.init_params(cfg, seed=0), cfg)
+    data = sorted((p for p in Path(ckpt).rglob("*") if p.is_file() and not p.name.endswith(".json")
+                   and "metadata" not in p.name), key=lambda p: -p.stat().st_size)
+    victim = data[0]
+    if damage == "removed":
+        victim.unlink()
+    else:
+        victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
+    result = subprocess.run([sys.executable, "-m", "evict3r_jax.cli", "run", "--example", "--example-frames", "2",
+                             "--size", "56", "--out", str(tmp_path / "out"), "--checkpoint", str(ckpt),
+                             "--no-compilation-cache", "--quiet"],
+                            capture_output=True, text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"}, timeout=600)
+    assert result.returncode == 2, result.stderr
+    assert "is damaged" in result.stderr and (victim.name in result.stderr or "data file" in result.stderr)
+    assert ("missing" if damage == "removed" else "truncated") in result.stderr, result.stderr
+    assert "does not match its config" not in result.stderr and "Traceback" not in result.stderr, result.stderr
+    assert not (tmp_path / "out" / "frames").exists()   # refused before anything was streamed

@@ -38,7 +38,12 @@ def plots(source: str) -> bool:
     return any(call in source for call in ("plt.show()", "plt.subplots(", "plt.figure("))
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+# The heavier notebooks (a trained-weights claim run, a budget sweep) run with -m slow.
+HEAVY_NOTEBOOKS = ("claim.ipynb", "budget_sweep.ipynb")
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in HEAVY_NOTEBOOKS else p
+                                  for p in NOTEBOOKS], ids=[p.name for p in NOTEBOOKS])
 def test_notebook_runs(path, this_python_kernel):
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
@@ -53,7 +58,12 @@ def test_notebook_runs(path, this_python_kernel):
             assert "image/png" in kinds, f"{path.name} cell {index} plots but shows no figure: {kinds}"
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+# The heavier notebooks (a trained-weights claim run, a budget sweep) run with -m slow.
+HEAVY_NOTEBOOKS = ("claim.ipynb", "budget_sweep.ipynb")
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in HEAVY_NOTEBOOKS else p
+                                  for p in NOTEBOOKS], ids=[p.name for p in NOTEBOOKS])
 def test_notebook_is_committed_with_its_figures(path):
     """Opened on GitHub or in Jupyter, a notebook shows its figures without being run (make_pictures.py)."""
     nbformat = pytest.importorskip("nbformat")

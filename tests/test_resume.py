@@ -11,6 +11,7 @@ eviction scores.
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -104,6 +105,30 @@ def test_a_resume_with_other_options_is_refused_listing_them(killed, capsys, arg
     assert {name: path.read_bytes() for name, path in after.items()} == before   # nothing written or lost
     assert (killed / "summary.json").read_bytes() == summary_before
     assert resume.latest_point(killed) is not None
+
+
+def data_files(folder: Path) -> list[Path]:
+    """The orbax/TensorStore data files of a saved state, largest first (not its manifests or metadata)."""
+    files = [p for p in folder.rglob("*") if p.is_file() and not p.name.endswith(".json")
+             and "metadata" not in p.name]
+    return sorted(files, key=lambda p: -p.stat().st_size)
+
+
+@pytest.mark.parametrize("damage", [pytest.param("removed", marks=pytest.mark.slow), "truncated"])  # a process each
+def test_a_damaged_resume_point_says_so_in_one_line(killed, tmp_path, damage):
+    """In a fresh process, so that what orbax's and TensorStore's threads print at exit is seen too."""
+    copy = tmp_path / "out"
+    shutil.copytree(killed, copy)
+    victim = data_files(resume.latest_point(copy) / resume.STATE_DIR)[0]
+    if damage == "removed":
+        victim.unlink()
+    else:
+        victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
+    result = subprocess.run([sys.executable, "-m", "evict3r_jax.cli", "run", "--resume", str(copy)],
+                            capture_output=True, text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"}, timeout=600)
+    assert result.returncode == 2, result.stderr
+    assert "is damaged" in result.stderr and ("missing" if damage == "removed" else "truncated") in result.stderr
+    assert "Traceback" not in result.stderr, result.stderr
 
 
 def test_resume_gives_the_uninterrupted_results(killed, uninterrupted, capsys):

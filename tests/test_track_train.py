@@ -22,6 +22,7 @@ def _leaves(tree):
     return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
 
 
+@pytest.mark.slow  # heavy; run with -m slow
 def test_a_few_steps_lower_the_track_loss(tmp_path):
     opts = track_train.TrackTrainOptions(**TINY, out=str(tmp_path))
     cfg = config.preset(opts.preset)

@@ -76,6 +76,7 @@ def test_a_few_steps_lower_the_loss():
     assert np.isfinite(history).all() and history[-1] < 0.8 * history[0], history
 
 
+@pytest.mark.slow  # heavy; run with -m slow
 def test_resume_reproduces_the_uninterrupted_run(tmp_path):
     def run(out, **kw):
         return trainer.train(trainer.TrainOptions(**TINY, checkpoint_every=2, out=str(tmp_path / out), **kw))

@@ -760,6 +760,13 @@ def _run_share(task, groups, data_root, specs, options, max_sequences, out_dir: 
     return results
 
 
+def _group_identity(plan: dict) -> list[tuple]:
+    """The sequences a plan evaluates, without where they were read from: shards on other hosts (or with their
+    own --fake-data tree) read the same sequences under other roots."""
+    return [(group["dataset"], group["density"], group["label"], tuple(group["sequences"]))
+            for group in plan["groups"]]
+
+
 def merge_outputs(out_dirs: Sequence[str | Path], out_dir: str | Path) -> list[dict]:
     """One table per task from the sequences logs of several ``--shard I/N`` folders (or any folders of
     the same evaluation), checked to be the same plan with every sequence present; the merged log and
@@ -785,7 +792,7 @@ def merge_outputs(out_dirs: Sequence[str | Path], out_dir: str | Path) -> list[d
             if plan is None:
                 plan, plan_source = plans[-1], source
             differences = records.option_differences(plan["options"], plans[-1]["options"])
-            if differences or plans[-1]["groups"] != plan["groups"]:
+            if differences or _group_identity(plans[-1]) != _group_identity(plan):
                 raise records.RecordsError(
                     f"merge: {source} evaluated {task} differently from {plan_source}: "
                     + ("; ".join(d.replace("saved", str(plan_source)).replace("given", str(source))

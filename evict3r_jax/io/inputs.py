@@ -133,8 +133,14 @@ def count_frames(source: FrameSource, stride: int = 1, max_frames: int | None = 
     return strided if max_frames is None else min(strided, max_frames)
 
 
+def _bomb_message(path: Path, error: Exception) -> str:
+    return (f"image {path} declares more pixels than an image file of a camera holds (a decompression bomb?): "
+            f"{error}")
+
+
 def load_image(path: Path) -> Image.Image:
-    """Decode an image file fully (PIL is lazy, so force it here to catch truncated files now)."""
+    """Decode an image file fully (PIL is lazy, so force it here to catch truncated files now). An animated GIF
+    or a multi-page TIFF gives its first frame."""
     try:
         image = Image.open(path)
         image.load()
@@ -143,7 +149,9 @@ def load_image(path: Path) -> Image.Image:
         return ImageOps.exif_transpose(image) if _exif_orientation(image) not in (None, 1) else image
     except FileNotFoundError as error:
         raise InputError(f"image {path} does not exist") from error
-    except (OSError, ValueError, Image.DecompressionBombError, SyntaxError) as error:
+    except Image.DecompressionBombError as error:
+        raise InputError(_bomb_message(path, error)) from None
+    except (OSError, ValueError, SyntaxError) as error:
         # UnidentifiedImageError is an OSError; truncated data raises OSError or SyntaxError.
         raise InputError(f"image {path} is corrupt or unreadable: {error}") from error
 
@@ -167,6 +175,8 @@ def read_image_size(path: Path) -> tuple[int, int]:
             return (height, width) if _exif_orientation(image) in EXIF_TRANSPOSED else (width, height)
     except FileNotFoundError as error:
         raise InputError(f"image {path} does not exist") from error
+    except Image.DecompressionBombError as error:  # raised by the header alone: nothing was decoded
+        raise InputError(_bomb_message(path, error)) from None
     except (OSError, ValueError, SyntaxError) as error:
         raise InputError(f"image {path} is corrupt or unreadable: {error}") from error
 
