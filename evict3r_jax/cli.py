@@ -416,6 +416,11 @@ def _report(summary: dict):
             + (f" ({metrics['ate_pct_path']:.1f}% of the {metrics['path_length']:.2f} m path)"
                if metrics.get("ate_pct_path") is not None else ""),
         ]))
+    track_metrics = (metrics or {}).get("tracks")
+    if track_metrics:
+        lines.append(f"  tracks vs ground truth: median {_number(track_metrics['median_px'], '.2f', ' px')}, "
+                     f"within 4 px {_number(track_metrics['within_4px'], '.1%')}, visibility accuracy "
+                     f"{_number(track_metrics['vis_acc'], '.1%')} ({track_metrics['visible_points']} visible points)")
     if summary.get("pretrained"):
         lines.append(f"  note: shipped weights {summary['pretrained']}, trained on generated scenes only (not the "
                      "released checkpoint)")

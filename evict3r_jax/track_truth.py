@@ -113,6 +113,16 @@ def unproject(xy: np.ndarray, depth: np.ndarray, extrinsic: np.ndarray, intrinsi
     return (cam - extrinsic[:3, 3]) @ extrinsic[:3, :3]  # R^T (p - t)
 
 
+@dataclass(frozen=True)
+class SequenceCameras:
+    """What ``ground_truth_tracks`` reads of a sequence: depths [S, H, W], extrinsics [S, 3, 4] (camera-from-world),
+    intrinsics [S, 3, 3] (e.g. the example's ground_truth.npz)."""
+
+    depths: np.ndarray
+    extrinsics: np.ndarray
+    intrinsics: np.ndarray
+
+
 def ground_truth_tracks(seq, query_points: np.ndarray, *, tolerance: float = DEFAULT_TOLERANCE) -> Tracks:
     """Tracks of ``query_points`` [Q, 2] (pixel (x, y) of frame 0, inside the image) through a sequence with
     ``depths`` [S, H, W], ``extrinsics`` [S, 3, 4] (camera-from-world) and ``intrinsics`` [S, 3, 3]

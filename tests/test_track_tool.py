@@ -122,3 +122,40 @@ def test_track_mode_choice(capsys):
         from evict3r_jax.runner.options import RunOptions, check_options
 
         check_options(RunOptions(track="grid:2", track_mode="sideways"))
+
+
+def test_track_without_options_uses_the_shipped_head_and_scores_as_track_eval(tmp_path, capsys):
+    """`run --example --track grid:8` and nothing else: the shipped small_scenes_track (said in the summary and
+    the report), its tracks scored against the example's ground truth exactly as train.track_eval scores the
+    streaming tracker (mode "query", full cache) on the same frames."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from evict3r_jax import io as eio
+    from evict3r_jax import pretrained, track_truth
+    from evict3r_jax.train import track_eval
+
+    out = tmp_path / "out"
+    code, stdout, err = run_cli(capsys, "run", "--example", "--example-frames", "6", "--out", str(out),
+                                "--track", "grid:8", "--no-compilation-cache")
+    assert code == 0, err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["pretrained"] == "small_scenes_track" and summary["random_weights"] is False
+    assert "shipped weights small_scenes_track" in stdout and "tracks vs ground truth" in stdout
+    scored = summary["example_metrics"]["tracks"]
+
+    cfg, params = pretrained.load_pretrained("small_scenes_track")
+    width = eio.read_frame_npz(out / "frames" / "frame_0000.npz")["depth"].shape[1]
+    images = np.stack([frame.image for frame in eio.iter_frames(out / "input", target=width)])  # as the run read them
+    written = np.load(out / "tracks.npz")
+    tracks, vis = track_eval.stream_tracks(jax.tree_util.tree_map(jnp.asarray, params), cfg, images,
+                                           written["query_points"], "query")
+    np.testing.assert_allclose(written["tracks"], tracks, atol=1e-3)
+    truth = eio.read_frame_npz(out / "input" / "ground_truth.npz")
+    gt = track_truth.ground_truth_tracks(track_truth.SequenceCameras(truth["depth"], truth["extrinsic"],
+                                                                     truth["intrinsic"]), written["query_points"])
+    expected = track_eval.summarise(*track_eval.errors(tracks, vis, gt))
+    assert scored["visible_points"] == expected["visible_points"] > 0
+    for key in ("median_px", "mean_px", "within_4px", "vis_acc"):
+        assert abs(scored[key] - expected[key]) < 1e-3, (key, scored[key], expected[key])

@@ -398,6 +398,9 @@ def finish(run: Run, result: StreamResult) -> dict:
     if run.example is not None and done:
         try:
             summary["example_metrics"] = example_metrics(run.example, done)
+            if run.track_points is not None and "tracks_npz" in summary.get("outputs", {}):
+                summary["example_metrics"]["tracks"] = example_track_metrics(
+                    run.example, done, run.out_dir / summary["outputs"]["tracks_npz"])
         except Exception as failure:  # noqa: BLE001 - a report, never a reason to lose the run's files
             logger.error("could not score the example against its ground truth: %s", failure)
             summary.setdefault("output_errors", []).append(f"example_metrics: {type(failure).__name__}: {failure}")
@@ -541,6 +544,24 @@ def example_metrics(example_info: dict, done: list) -> dict:
     metrics = sequence_metrics(np.stack(depths), np.stack(extrinsics), gt_depth, truth["extrinsic"][indices])
     metrics = {key: (float(value) if np.isfinite(value) else None) for key, value in metrics.items()}
     return {**metrics, "frames": len(done), "protocol": EXAMPLE_METRICS_PROTOCOL}
+
+
+def example_track_metrics(example_info: dict, done: list, tracks_npz: Path) -> dict:
+    """The written tracks against the example's ground-truth tracks (``track_truth``, from its depth and
+    cameras), scored as ``train.track_eval`` scores them: pixel errors of the visible points of frames 1..,
+    the share within 1/2/4/8 px, and the visibility accuracy."""
+    from evict3r_jax import track_truth
+    from evict3r_jax.train import track_eval
+
+    truth = eio.read_frame_npz(example_info["ground_truth"]["npz"])
+    indices = [record.source_index for record in done]
+    seq = track_truth.SequenceCameras(depths=truth["depth"][indices], extrinsics=truth["extrinsic"][indices],
+                                      intrinsics=truth["intrinsic"][indices])
+    with np.load(tracks_npz) as written:
+        tracks, vis, queries = written["tracks"], written["vis"], written["query_points"]
+    gt = track_truth.ground_truth_tracks(seq, queries)
+    scores = track_eval.summarise(*track_eval.errors(tracks, vis, gt))
+    return {key: (value if np.isfinite(value) else None) for key, value in scores.items()}  # JSON: no NaN
 
 
 def prepare_example(out_dir: str | os.PathLike, n_frames: int = 16, size: int = eio.DEFAULT_TARGET_SIZE) -> dict:
