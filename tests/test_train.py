@@ -305,3 +305,16 @@ def test_matching_probe_runs_and_reports_against_the_constant_prediction(capsys)
     assert float(matching_probe.rotation_loss(jnp.asarray(target), jnp.asarray(target))) == 0.0
     with pytest.raises(ValueError, match="--shift"):
         matching_probe.run("tiny", 1, 1, 1e-3, (56, 42), 4, 8.0, 1, 1)
+
+
+def test_matching_probe_with_the_correspondence_loss_lowers_it():
+    """--corr-weight: the attention's cross-entropy against the rolled copy's known correspondence, on the
+    held-out pairs, falls within a few steps (and is measured, not trained, without the weight)."""
+    from evict3r_jax.train import matching_probe
+
+    records = matching_probe.run("tiny", steps=4, batch=2, lr=3e-3, size=(56, 42), max_shift=1, degrees=8.0,
+                                 held_out_batches=1, every=4, corr_weight=1.0, corr_layers=[0, 1])
+    first, last = records[0]["held_out_correspondence"], records[-1]["held_out_correspondence"]
+    assert np.isfinite([first, last]).all() and 0 < last < first, records
+    with pytest.raises(ValueError, match="--corr-layers"):
+        matching_probe.run("tiny", 1, 1, 1e-3, (56, 42), 1, 8.0, 1, 1, corr_layers=[99])

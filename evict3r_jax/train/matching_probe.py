@@ -31,7 +31,7 @@ import optax
 from jaxtyping import Array, Float
 
 from evict3r_jax import config, geometry, model, scenes
-from evict3r_jax.train import losses
+from evict3r_jax.train import correspondence, losses
 from evict3r_jax.train.cli import pair
 
 TRAIN_SEEDS = 7_000_000     # scene seeds of training pairs: this + step * batch + index
@@ -41,6 +41,13 @@ HELD_OUT_SEEDS = 3_000_000  # of held-out pairs: this + k * batch + index, below
 def rolled_pair(seed: int, shift: int, size: tuple[int, int], patch: int, degrees: float):
     """(images [2, h, w, 3], pose_enc [2, 9]) of one example: a scene's first frame and its copy rolled by
     ``shift`` patches (positive: content moves right), with frame 1's target a turn of shift x degrees."""
+    images, pose_enc, _ = rolled_pair_with_correspondence(seed, shift, size, patch, degrees)
+    return images, pose_enc
+
+
+def rolled_pair_with_correspondence(seed: int, shift: int, size: tuple[int, int], patch: int, degrees: float):
+    """``rolled_pair`` and the pair's correspondence targets (``correspondence.target_arrays``: frame 1's patch x
+    is frame 0's patch x - shift; the wrapped-around columns have none)."""
     seq = scenes.random_sequence(seed, 1, size)
     image = seq.images[0]
     images = np.stack([image, np.roll(image, shift * patch, axis=1)])
@@ -51,16 +58,24 @@ def rolled_pair(seed: int, shift: int, size: tuple[int, int], patch: int, degree
     extrinsics[1, :, :3] = turn
     intrinsics = np.repeat(seq.intrinsics[:1].astype(np.float64), 2, axis=0)
     pose_enc = geometry.extri_intri_to_pose_encoding(extrinsics, intrinsics, image.shape[:2])
-    return images.astype(np.float32), pose_enc.astype(np.float32)
+    view = correspondence.rolled_copy(seq.depths[0], np.eye(4)[:3], seq.intrinsics[0], shift * patch)
+    targets = correspondence.target_arrays(correspondence.correspondence_targets(view, patch))
+    return images.astype(np.float32), pose_enc.astype(np.float32), targets
 
 
-def probe_batch(step: int, batch: int, size, patch: int, max_shift: int, degrees: float, held_out: bool = False):
-    """Images [b, 2, h, w, 3] and targets [b, 2, 9] of one step (or of held-out batch ``step``)."""
+def probe_batch(step: int, batch: int, size, patch: int, max_shift: int, degrees: float, held_out: bool = False,
+                with_correspondence: bool = False):
+    """Images [b, 2, h, w, 3] and targets [b, 2, 9] of one step (or of held-out batch ``step``); with
+    ``with_correspondence`` also {corr_index, corr_weight} [b, 1, P, 4]."""
     base = HELD_OUT_SEEDS if held_out else TRAIN_SEEDS
     rng = np.random.default_rng([base, step])
     shifts = rng.integers(-max_shift, max_shift + 1, batch)
-    pairs = [rolled_pair(base + step * batch + i, int(k), size, patch, degrees) for i, k in enumerate(shifts)]
-    return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
+    pairs = [rolled_pair_with_correspondence(base + step * batch + i, int(k), size, patch, degrees)
+             for i, k in enumerate(shifts)]
+    images, targets = np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
+    if not with_correspondence:
+        return images, targets
+    return images, targets, {key: np.stack([p[2][key] for p in pairs]) for key in pairs[0][2]}
 
 
 def rotation_loss(pred: Float[Array, "b 2 9"], target: Float[Array, "b 2 9"]) -> Float[Array, ""]:
@@ -69,9 +84,12 @@ def rotation_loss(pred: Float[Array, "b 2 9"], target: Float[Array, "b 2 9"]) ->
 
 
 def run(preset: str, steps: int, batch: int, lr: float, size: tuple[int, int], max_shift: int, degrees: float,
-        held_out_batches: int, every: int, seed: int = 0, out=None) -> list[dict]:
+        held_out_batches: int, every: int, seed: int = 0, out=None, corr_weight: float = 0.0,
+        corr_layers: Sequence[int] | None = None, corr_heads: Sequence[int] | None = None) -> list[dict]:
     """Train ``preset`` from random weights on the probe's task; one record (also printed to ``out``, default
-    stdout) at the start and every ``every`` steps."""
+    stdout) at the start and every ``every`` steps. ``corr_weight`` > 0 adds the correspondence loss on the
+    global attention (``train.correspondence``) in ``corr_layers`` (default the middle one) and ``corr_heads``
+    (default all); the records then carry its held-out value (``held_out_correspondence``) whatever the weight."""
     out = sys.stdout if out is None else out
     cfg = config.preset(preset)
     patch = cfg.patch_size
@@ -79,43 +97,63 @@ def run(preset: str, steps: int, batch: int, lr: float, size: tuple[int, int], m
         raise ValueError(f"--size must be a multiple of the patch size {patch}, got {size[0]}x{size[1]}")
     if not 1 <= max_shift < size[0] // patch:
         raise ValueError(f"--shift must be between 1 and {size[0] // patch - 1} patches at width {size[0]}")
+    layers = correspondence.chosen_layers(cfg, corr_layers)
+    heads = correspondence.chosen_heads(cfg, range(cfg.num_heads) if corr_heads is None else corr_heads)
+    if not (np.isfinite(corr_weight) and corr_weight >= 0):
+        raise ValueError(f"--corr-weight must be a finite number >= 0, got {corr_weight}")
     params = jax.tree_util.tree_map(jnp.asarray, model.init_params(cfg, seed=seed))
     optimizer = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(lr, b1=0.9, b2=0.95, weight_decay=0.0))
     opt_state = optimizer.init(params)
     forward = jax.jit(lambda p, x: model.forward(p, x, cfg=cfg)["pose_enc"])
 
-    def loss(p, images, target):
-        return losses.camera_loss(model.forward(p, images, cfg=cfg)["pose_enc"], target)
+    def losses_of(p, images, target, corr):
+        tap = correspondence.attention_tap(corr["corr_index"], corr["corr_weight"], cfg, 2, layers, heads)
+        out = model.clip_forward(p, images, cfg=cfg, attention_tap=tap)
+        return losses.camera_loss(out["pose_enc"], target), out["attention_tap"]
+
+    def loss(p, images, target, corr):
+        if corr_weight == 0:  # the camera loss alone: no tap in the trained forward
+            return losses.camera_loss(model.clip_forward(p, images, cfg=cfg)["pose_enc"], target)
+        camera, attention = losses_of(p, images, target, corr)
+        return camera + corr_weight * attention
 
     @jax.jit
-    def train_step(p, state, images, target):
-        value, grads = jax.value_and_grad(loss)(p, images, target)
+    def train_step(p, state, images, target, corr):
+        value, grads = jax.value_and_grad(loss)(p, images, target, corr)
         updates, state = optimizer.update(grads, state, p)
         return optax.apply_updates(p, updates), state, value
 
-    held = [probe_batch(k, batch, size, patch, max_shift, degrees, held_out=True) for k in range(held_out_batches)]
-    targets = np.concatenate([t for _, t in held])
+    held_corr = jax.jit(lambda p, images, target, corr: losses_of(p, images, target, corr)[1])
+    held = [probe_batch(k, batch, size, patch, max_shift, degrees, held_out=True, with_correspondence=True)
+            for k in range(held_out_batches)]
+    targets = np.concatenate([t for _, t, _ in held])
     best_constant = np.median(targets[:, 1:, 3:7], axis=0, keepdims=True)   # the L1-optimal constant, near Huber's
     constant = float(losses.huber(jnp.broadcast_to(best_constant, targets[:, 1:, 3:7].shape), targets[:, 1:, 3:7]))
 
     def measure(step: int, train_loss: float | None, seconds: float) -> dict:
-        rot = np.mean([float(rotation_loss(forward(params, x), t)) for x, t in held])
+        rot = np.mean([float(rotation_loss(forward(params, x), t)) for x, t, _ in held])
+        corr = np.mean([float(held_corr(params, x, t, c)) for x, t, c in held])
         images = jnp.asarray(held[0][0])
         still = images.at[:, 1].set(images[:, 0])
         moved = float(jnp.abs(forward(params, images)[:, 1, 3:7] - forward(params, still)[:, 1, 3:7]).mean())
         record = dict(step=step, train_loss=train_loss, held_out_rotation=float(rot), constant=constant,
-                      image_dependence=moved, seconds=round(seconds, 1))
+                      image_dependence=moved, held_out_correspondence=float(corr), corr_weight=corr_weight,
+                      seconds=round(seconds, 1))
         print(json.dumps(record), file=out, flush=True)
         return record
 
     start = time.perf_counter()
     records = [measure(0, None, 0.0)]
     for step in range(steps):
-        images, target = probe_batch(step, batch, size, patch, max_shift, degrees)
-        params, opt_state, value = train_step(params, opt_state, images, target)
+        images, target, corr = probe_batch(step, batch, size, patch, max_shift, degrees, with_correspondence=True)
+        params, opt_state, value = train_step(params, opt_state, images, target, corr)
         if (step + 1) % every == 0 or step + 1 == steps:
             records.append(measure(step + 1, float(value), time.perf_counter() - start))
     return records
+
+
+def ints(text: str) -> list[int]:
+    return [int(part) for part in text.split(",") if part.strip()]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -130,11 +168,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--held-out", type=int, default=8, help="held-out batches (8)")
     ap.add_argument("--every", type=int, default=250, help="measure every N steps (250)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the random weights (0)")
+    ap.add_argument("--corr-weight", type=float, default=0.0, help="weight of the correspondence loss on the "
+                    "global attention (train.correspondence; default 0: camera loss only)")
+    ap.add_argument("--corr-layers", type=ints, default=None, help="global layers it supervises, comma-separated "
+                    "(default the middle one)")
+    ap.add_argument("--corr-heads", type=ints, default=None, help="heads it supervises (default all)")
     a = ap.parse_args(argv)
     if a.steps < 1 or a.batch < 1 or a.held_out < 1 or a.every < 1:
         ap.error("--steps, --batch, --held-out and --every must be positive")
     try:
-        run(a.preset, a.steps, a.batch, a.lr, a.size, a.shift, a.degrees, a.held_out, a.every, a.seed)
+        run(a.preset, a.steps, a.batch, a.lr, a.size, a.shift, a.degrees, a.held_out, a.every, a.seed,
+            corr_weight=a.corr_weight, corr_layers=a.corr_layers, corr_heads=a.corr_heads)
     except ValueError as error:
         ap.error(str(error))
     return 0
