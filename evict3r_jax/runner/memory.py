@@ -58,7 +58,8 @@ class MemoryPlan:
 
 
 def gib(n: int) -> str:
-    return f"{n / 2**30:.2f} GiB"
+    """Bytes as GiB, or as MiB below 1 GiB (a small model's plan would read 0.00 GiB)."""
+    return f"{n / 2**30:.2f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
 
 
 def parse_memory(text: str) -> int:
