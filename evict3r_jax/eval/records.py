@@ -22,9 +22,9 @@ import json
 import logging
 import os
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Iterable
 
-import numpy as np
+from evict3r_jax.io.writers import to_jsonable
 
 logger = logging.getLogger(__name__)
 
@@ -44,19 +44,9 @@ def record_key(record: dict) -> str:
     return job_key(record["task"], record["group"], record["sequence"])
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
-
-
 def dumps(record: dict) -> str:
     """One line of the log (floats as their shortest exact repr: a record reads back bit-identical)."""
-    return json.dumps(record, default=_jsonable, allow_nan=True, separators=(",", ":"))
+    return json.dumps(record, default=to_jsonable, allow_nan=True, separators=(",", ":"))
 
 
 def log_path(out_dir: str | os.PathLike) -> Path:

@@ -55,7 +55,8 @@ def atomic_output(path: str | os.PathLike) -> Iterator[BinaryIO]:
         raise
 
 
-def _to_jsonable(value: Any) -> Any:
+def to_jsonable(value: Any) -> Any:
+    """json's ``default=``: numpy scalars and arrays as Python numbers and lists, paths as strings."""
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, np.generic):
@@ -67,7 +68,7 @@ def _to_jsonable(value: Any) -> Any:
 
 def write_json(path: str | os.PathLike, data: Any) -> Path:
     """Atomically write JSON (numpy arrays and scalars and Paths converted)."""
-    text = json.dumps(data, indent=2, default=_to_jsonable, allow_nan=True)
+    text = json.dumps(data, indent=2, default=to_jsonable, allow_nan=True)
     with atomic_output(path) as handle:
         handle.write(text.encode("utf-8") + b"\n")
     return Path(path)
