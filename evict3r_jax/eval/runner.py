@@ -996,8 +996,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         loaded = runner.load_model(args.checkpoint, args.preset, cache_dir=args.cache_dir, seed=args.seed,
                                    random_weights=args.random_weights)
-        if loaded.note is not None:
-            sys.stderr.write(f"{loaded.note}\n")
+        if loaded.note is not None and not logging.getLogger("evict3r_jax.runner").isEnabledFor(logging.INFO):
+            sys.stderr.write(f"{loaded.note}\n")   # which weights, also below --log-level info (logged above it)
         if loaded.random_weights:
             banner = "!" * 100
             sys.stderr.write(f"{banner}\n{runner.RANDOM_WEIGHTS_WARNING}\n{banner}\n")
