@@ -152,8 +152,11 @@ def build_parser() -> argparse.ArgumentParser:
                               description="Stream frames through the model; every frame's results are written as "
                               "they are produced, the point cloud, trajectory and summary at the end.",
                               epilog=RUN_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
-    run.add_argument("input", nargs="?", help="a folder of images (natural order), a glob pattern, an image or a "
-                     "video file")
+    run.add_argument("input", nargs="*", help="a folder of images (natural order), a glob pattern, an image or a "
+                     "video file; several inputs of one frame size stream as members of one program, each into "
+                     "OUT/<its name>")
+    run.add_argument("--inputs", metavar="LIST.txt", default=None, help="inputs one per line (with or instead of "
+                     "INPUT ...): streamed together as several inputs are")
     run.add_argument("--example", action="store_true", help="write the built-in synthetic room sequence (with its "
                      "ground truth) into OUT/input, run on it and score the run against the ground truth (depth "
                      "Abs Rel, delta<1.25, ATE; in the report and summary.json)")
@@ -353,6 +356,12 @@ def _cmd_run(args, parser, argv: Sequence[str]) -> int:
 
 
 def _cmd_run_streams(args, parser, argv: Sequence[str], runner, progress: bool, live) -> int:
+    from evict3r_jax.runner import many
+
+    inputs = list(args.input) + (many.read_input_list(args.inputs) if args.inputs is not None else [])
+    if len(inputs) > 1:
+        return _cmd_run_many(args, parser, inputs, runner, progress)
+    args.input = inputs[0] if inputs else None
     if args.resume is not None:
         if args.example or (args.out is not None and args.out != args.resume):
             parser.error("--resume OUT continues the run in OUT: give no --example, and no other --out")
@@ -380,6 +389,22 @@ def _cmd_run_streams(args, parser, argv: Sequence[str], runner, progress: bool, 
     else:
         summary = runner.run_stream_to_dir(args.input, args.out, **options)
     _report(summary)
+    return EXIT_OK
+
+
+def _cmd_run_many(args, parser, inputs: list[str], runner, progress: bool) -> int:
+    from evict3r_jax.runner import many
+
+    if args.example or args.resume is not None:
+        parser.error("several inputs: give no --example and no --resume")
+    if args.out is None:
+        parser.error("the following arguments are required: --out")
+    options = dict(_run_options(args), progress=progress, checkpoint_every=args.checkpoint_every,
+                   overwrite=args.overwrite, rerun=args.rerun or args.rerun_spawn)
+    if options["size"] is None:
+        options["size"] = runner.eio.DEFAULT_TARGET_SIZE
+    for summary in many.run_many(inputs, args.out, **options):
+        _report(summary)
     return EXIT_OK
 
 

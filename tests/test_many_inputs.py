@@ -1,0 +1,70 @@
+"""`evict3r-jax run IN1 IN2 ... --out DIR`: several inputs of one frame size as members of one compiled program,
+each into DIR/<name>, the shorter one finishing early; every file as a run of that input alone writes it."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from evict3r_jax import cli, example, runner
+from evict3r_jax import io as eio
+from evict3r_jax.runner import many
+
+SIZE = 56
+COMMON = ["--size", str(SIZE), "--random-weights", "--budget", "0.5", "--no-compilation-cache", "-q"]
+LENGTHS = {"a": 5, "b": 3}
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("inputs")
+    for name, frames in LENGTHS.items():
+        example.write_example(root / name, frames, runner.example_size(SIZE))
+    return root
+
+
+def npz_files(folder):
+    return sorted(p.relative_to(folder) for p in (folder / "frames").glob("*.npz"))
+
+
+def test_members_write_what_each_input_alone_writes(inputs, tmp_path):
+    both = tmp_path / "both"
+    (tmp_path / "list.txt").write_text(f"{inputs / 'a'}\n# a comment\n\n{inputs / 'b'}\n")
+    assert cli.main(["run", "--inputs", str(tmp_path / "list.txt"), "--out", str(both), *COMMON]) == 0
+    for name, frames in LENGTHS.items():
+        alone = tmp_path / f"alone_{name}"
+        assert cli.main(["run", str(inputs / name), "--out", str(alone), *COMMON]) == 0
+        member = both / name
+        assert npz_files(member) == npz_files(alone) and len(npz_files(member)) == frames   # b ended early
+        for rel in npz_files(alone):
+            a, b = eio.read_frame_npz(alone / rel), eio.read_frame_npz(member / rel)
+            assert a.keys() == b.keys()
+            for key in a:
+                np.testing.assert_allclose(b[key], a[key], rtol=1e-5, atol=1e-6, err_msg=f"{name} {rel} {key}")
+        summary, reference = (json.loads((folder / "summary.json").read_text()) for folder in (member, alone))
+        assert summary["completed"] and summary["frames"] == frames
+        for key in ("evicted_tokens_per_layer", "valid_tokens_per_layer", "frame_names"):
+            assert summary[key] == reference[key], key
+        assert (member / "trajectory_tum.txt").exists() and (member / "points.ply").exists()
+
+
+def test_inputs_of_other_sizes_or_unsupported_options_are_refused(inputs, tmp_path, capsys):
+    from PIL import Image
+
+    other = tmp_path / "square"   # 1:1 frames: another model input size than the 4:3 example's
+    other.mkdir()
+    for i in range(2):
+        Image.new("RGB", (64, 64), (10 * i, 80, 160)).save(other / f"f{i}.png")
+    code = cli.main(["run", str(inputs / "a"), str(other), "--out", str(tmp_path / "x"), *COMMON])
+    assert code == 2 and "one frame size" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()   # refused before any folder is made
+    code = cli.main(["run", str(inputs / "a"), str(inputs / "b"), "--out", str(tmp_path / "y"), *COMMON,
+                     "--track", "grid:2"])
+    assert code == 2 and "--track: not with several inputs" in capsys.readouterr().err
+
+
+def test_member_folders_are_named_after_the_inputs_and_unique():
+    assert [p.name for p in many.member_folders(["x/scene", "y/scene/", "clip.mp4"], "out")] == \
+        ["scene", "scene_2", "clip"]
