@@ -18,22 +18,13 @@ from pathlib import Path
 
 import pytest
 
+from evict3r_jax.benchmarks.eval_scale import metric_view
 from evict3r_jax.eval import distributed, records, runner
 
 # Random tiny weights: the plumbing is under test, not the scores; 3 sequences so that shares differ in size.
 COMMON = ["pose", "--fake-data", "--datasets", "sintel", "--max-sequences", "3", "--budgets", "0.5",
           "--random-weights", "--log-level", "warning"]
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def metric_view(results: dict) -> dict:
-    """What the tables say, without the timings: per group and method, the sequences, averages and counts."""
-    view = {}
-    for group in results["groups"]:
-        for method, entry in group["methods"].items():
-            view[(group["label"], method)] = (tuple(group["sequences"]), json.dumps(entry.get("average")),
-                                              entry["evaluated"], entry["skipped"])
-    return view
 
 
 def read_results(out: Path) -> dict:
