@@ -68,3 +68,27 @@ def test_inputs_of_other_sizes_or_unsupported_options_are_refused(inputs, tmp_pa
 def test_member_folders_are_named_after_the_inputs_and_unique():
     assert [p.name for p in many.member_folders(["x/scene", "y/scene/", "clip.mp4"], "out")] == \
         ["scene", "scene_2", "clip"]
+
+
+def test_on_two_devices_the_members_are_stacked_and_sharded(inputs, tmp_path):
+    """Two host devices (XLA_FLAGS): the members are one stacked state sharded over both; the frames equal those
+    of each input alone (the test above: the same within 1e-5)."""
+    import os
+    import subprocess
+    import sys
+
+    both = tmp_path / "both"
+    code = ("import sys; from evict3r_jax import cli; sys.exit(cli.main(sys.argv[1:]))")
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    result = subprocess.run([sys.executable, "-c", code, "run", str(inputs / "a"), str(inputs / "b"), "--out",
+                             str(both), *COMMON[:-1], "--log-level", "info"], env=env, capture_output=True, text=True,
+                            timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "stacked at" in result.stderr and "over 2 devices" in result.stderr, result.stderr[-3000:]
+    alone = tmp_path / "alone_a"
+    assert cli.main(["run", str(inputs / "a"), "--out", str(alone), *COMMON]) == 0
+    for rel in npz_files(alone):
+        a, b = eio.read_frame_npz(alone / rel), eio.read_frame_npz(both / "a" / rel)
+        for key in ("depth", "world_points", "extrinsic"):
+            np.testing.assert_allclose(b[key], a[key], rtol=1e-4, atol=1e-5, err_msg=f"{rel} {key}")
+    assert len(npz_files(both / "b")) == LENGTHS["b"]

@@ -115,7 +115,7 @@ def stream_many(runs: list[Run], progress: bool = True) -> list[StreamResult]:
             params = run_params if params is None else params  # one model: the first member's copy serves all
             states.append(state)
             run.summary["cache"]["bytes"] = cache_bytes_by_part(state)
-        states = tuple(states)
+        states, params = _layout(runs, tuple(states), params)
         step_fn = sweep.make_sweep_step(cfg, first.plan.policy, camera_mode=o.camera_mode, independent_frames=True)
         sources = [eio.read_ahead(eio.iter_frames(run.opened.source, mode=o.mode, target=o.size, stride=o.stride,
                                                   max_frames=o.max_frames)) for run in runs]
@@ -180,6 +180,31 @@ def stream_many(runs: list[Run], progress: bool = True) -> list[StreamResult]:
                 error = error or caught
     return [StreamResult(writer.done, latencies[i], read_ms[i], totals[i], compile_s,
                          error or writer.failed) for i, writer in enumerate(writers)]
+
+
+def _layout(runs: list[Run], states: tuple, params):
+    """The members layout on one device; with several devices, stacked at the largest capacity and sharded over
+    as many devices as divide the member count (members whose states differ in more than the capacities stay in
+    the members layout)."""
+    import jax
+
+    from evict3r_jax import sweep
+
+    devices = jax.devices()
+    count = max(d for d in range(1, min(len(devices), len(runs)) + 1) if len(runs) % d == 0)
+    if count == 1:
+        return states, params
+    capacity = max(int(state.kv.valid.shape[-1]) for state in states)
+    iterations = runs[0].loaded.cfg.camera_iterations
+    camera = max(int(state.camera.valid.shape[-1]) // iterations for state in states)
+    stackable = [run.plan.make_state(capacity_tokens=capacity, camera_capacity_frames=camera) for run in runs]
+    shapes = {tuple(jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda x: x.shape, s))) for s in stackable}
+    if len(shapes) != 1:
+        logger.info("several inputs: their states differ beyond the cache capacity; one device, members layout")
+        return states, params
+    mesh = sweep.sweep_mesh(devices[:count])
+    logger.info("several inputs: stacked at %d tokens per layer over %d devices", capacity, count)
+    return sweep.shard_sweep(sweep.stack(stackable), mesh), sweep.replicate(params, mesh)
 
 
 __all__ = ["member_folders", "read_input_list", "run_many", "stream_many"]

@@ -60,8 +60,10 @@ class CachePlan:
     n_frames: int | None
     memory: Any = None                 # the runner.memory.MemoryPlan of --memory / --budget auto, else None
 
-    def make_state(self):
-        """A fresh, empty stream state (call under ``jax.eval_shape`` for its shapes only)."""
+    def make_state(self, capacity_tokens: int | None = None, camera_capacity_frames: int | None = None):
+        """A fresh, empty stream state (call under ``jax.eval_shape`` for its shapes only); ``capacity_tokens`` and
+        ``camera_capacity_frames``: larger static capacities than the plan's (members of one stacked program
+        share the largest; unused slots are masked, so the outputs stay the same)."""
         import jax.numpy as jnp
 
         from evict3r_jax import stream
@@ -70,8 +72,10 @@ class CachePlan:
         width, height = self.image_size
         return stream.init_state(self.cfg, (height, width), self.capacity_frames, policy=self.policy,
                                  budget=self.budget, temp=o.temp, window=o.window, headroom=o.headroom,
-                                 horizon_frames=self.n_frames, camera_capacity_frames=o.camera_capacity_frames,
-                                 dtype=jnp.bfloat16 if o.dtype == "bfloat16" else jnp.float32)
+                                 horizon_frames=self.n_frames,
+                                 camera_capacity_frames=camera_capacity_frames or o.camera_capacity_frames,
+                                 dtype=jnp.bfloat16 if o.dtype == "bfloat16" else jnp.float32,
+                                 **({} if capacity_tokens is None else {"capacity_tokens": capacity_tokens}))
 
 
 def _budget(policy: str, budget, n_frames: int | None):
