@@ -63,6 +63,27 @@ def test_a_killed_eval_continues_from_its_log_to_the_same_tables(uninterrupted, 
     assert metric_view(read_results(out)) == metric_view(read_results(uninterrupted))
 
 
+def test_an_eval_killed_with_sigkill_continues_to_the_same_tables(uninterrupted, tmp_path):
+    """A real SIGKILL once the first sequence is in the log; the rerun streams only the rest."""
+    out = tmp_path / "sigkill"
+    argv = [sys.executable, "-m", "evict3r_jax.cli", "eval", *COMMON, "--out", str(out)]
+    process = subprocess.Popen(argv, env=dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT)),
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and process.poll() is None:
+        if records.log_path(out).exists() and sequence_lines(out):
+            break
+        time.sleep(0.05)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    kept = len(sequence_lines(out))
+    assert 1 <= kept <= 3
+    assert runner.main([*COMMON, "--out", str(out)]) == 0
+    lines = sequence_lines(out)
+    assert len({records.record_key(line) for line in lines}) == 3 and len(lines) == 3   # none streamed twice
+    assert metric_view(read_results(out)) == metric_view(read_results(uninterrupted))
+
+
 def test_a_rerun_with_other_options_is_refused(uninterrupted, tmp_path, capsys):
     out = tmp_path / "other"
     out.mkdir()
