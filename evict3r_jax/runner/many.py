@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import sys
 import time
 from pathlib import Path
 from typing import Sequence
@@ -108,20 +109,21 @@ def stream_many(runs: list[Run], progress: bool = True) -> list[StreamResult]:
     bar = None
     try:
         device = jax.devices()[0]
-        params = None
-        states = []
-        for run in runs:
-            run_params, state = _allocate(run, StreamStart(), device)
-            params = run_params if params is None else params  # one model: the first member's copy serves all
-            states.append(state)
+        stacked = _stacking(runs)   # None: members layout; else (mesh, capacity tokens, camera capacity frames)
+        make = ((lambda run: run.plan.make_state()) if stacked is None else
+                (lambda run: run.plan.make_state(capacity_tokens=stacked[1], camera_capacity_frames=stacked[2])))
+        params, first_state = _allocate(runs[0], StreamStart(state=make(runs[0])), device)
+        states = (first_state, *(make(run) for run in runs[1:]))   # one model: its parameters once for all
+        for run, state in zip(runs, states):
             run.summary["cache"]["bytes"] = cache_bytes_by_part(state)
-        states, params = _layout(runs, tuple(states), params)
+        if stacked is not None:
+            mesh = stacked[0]
+            states, params = sweep.shard_sweep(sweep.stack(states), mesh), sweep.replicate(params, mesh)
         step_fn = sweep.make_sweep_step(cfg, first.plan.policy, camera_mode=o.camera_mode, independent_frames=True)
         sources = [eio.read_ahead(eio.iter_frames(run.opened.source, mode=o.mode, target=o.size, stride=o.stride,
                                                   max_frames=o.max_frames)) for run in runs]
         if progress:
             from tqdm.auto import tqdm
-            import sys
 
             total = sum(run.opened.n_frames or 0 for run in runs) or None
             bar = tqdm(total=total, unit="frame", file=sys.stderr, dynamic_ncols=True, desc="streaming")
@@ -182,10 +184,11 @@ def stream_many(runs: list[Run], progress: bool = True) -> list[StreamResult]:
                          error or writer.failed) for i, writer in enumerate(writers)]
 
 
-def _layout(runs: list[Run], states: tuple, params):
-    """The members layout on one device; with several devices, stacked at the largest capacity and sharded over
-    as many devices as divide the member count (members whose states differ in more than the capacities stay in
-    the members layout)."""
+def _stacking(runs: list[Run]):
+    """None for the members layout (one device); with several devices (mesh, capacity, camera capacity): the
+    members stacked at the largest cache and camera-cache capacities (extra slots are masked: the outputs stay
+    the same) over as many devices as divide the member count. Members whose states then still differ in shape
+    stay in the members layout. Decided from the states' shapes alone: nothing is allocated here."""
     import jax
 
     from evict3r_jax import sweep
@@ -193,18 +196,18 @@ def _layout(runs: list[Run], states: tuple, params):
     devices = jax.devices()
     count = max(d for d in range(1, min(len(devices), len(runs)) + 1) if len(runs) % d == 0)
     if count == 1:
-        return states, params
-    capacity = max(int(state.kv.valid.shape[-1]) for state in states)
+        return None
+    capacity = max(int(run.abstract_state.kv.valid.shape[-1]) for run in runs)
     iterations = runs[0].loaded.cfg.camera_iterations
-    camera = max(int(state.camera.valid.shape[-1]) // iterations for state in states)
-    stackable = [run.plan.make_state(capacity_tokens=capacity, camera_capacity_frames=camera) for run in runs]
-    shapes = {tuple(jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda x: x.shape, s))) for s in stackable}
+    camera = max(int(run.abstract_state.camera.valid.shape[-1]) // iterations for run in runs)
+    shapes = {tuple(leaf.shape for leaf in jax.tree_util.tree_leaves(jax.eval_shape(
+        lambda run=run: run.plan.make_state(capacity_tokens=capacity, camera_capacity_frames=camera))))
+        for run in runs}
     if len(shapes) != 1:
-        logger.info("several inputs: their states differ beyond the cache capacity; one device, members layout")
-        return states, params
-    mesh = sweep.sweep_mesh(devices[:count])
+        logger.info("several inputs: their states differ beyond the capacities; members layout on one device")
+        return None
     logger.info("several inputs: stacked at %d tokens per layer over %d devices", capacity, count)
-    return sweep.shard_sweep(sweep.stack(stackable), mesh), sweep.replicate(params, mesh)
+    return sweep.sweep_mesh(devices[:count]), capacity, camera
 
 
 __all__ = ["member_folders", "read_input_list", "run_many", "stream_many"]
