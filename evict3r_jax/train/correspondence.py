@@ -19,7 +19,6 @@ anyway (``layers.attention_and_logits``), so it costs no second [heads, queries,
 from __future__ import annotations
 
 from dataclasses import dataclass
-from types import SimpleNamespace
 from typing import Sequence
 
 import jax
@@ -92,7 +91,7 @@ def correspondence_targets(seq, patch: int, *, tolerance: float = track_truth.DE
     xy, visible = [], []
     for t, s in pairs:
         # track_truth follows queries of its frame 0 (here t) into its other frames (here s).
-        view = SimpleNamespace(depths=depths[[t, s]], extrinsics=np.asarray(seq.extrinsics)[[t, s]],
+        view = track_truth.SequenceCameras(depths=depths[[t, s]], extrinsics=np.asarray(seq.extrinsics)[[t, s]],
                                intrinsics=np.asarray(seq.intrinsics)[[t, s]])
         tracks = track_truth.ground_truth_tracks(view, centres, tolerance=tolerance)
         xy.append(tracks.tracks[1])
@@ -113,7 +112,7 @@ def rolled_copy(image_depth: np.ndarray, extrinsic: np.ndarray, intrinsic: np.nd
     such pixel in frame 0 and come out not visible."""
     moved = np.asarray(intrinsic, np.float64).copy()
     moved[0, 2] += shift
-    return SimpleNamespace(depths=np.stack([image_depth, np.roll(image_depth, shift, axis=1)]),
+    return track_truth.SequenceCameras(depths=np.stack([image_depth, np.roll(image_depth, shift, axis=1)]),
                            extrinsics=np.stack([extrinsic, extrinsic]),
                            intrinsics=np.stack([np.asarray(intrinsic, np.float64), moved]))
 
