@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from evict3r_jax import config, model, pretrained
-from evict3r_jax.train import cli, data, evaluate, losses, trainer
+from evict3r_jax.train import cli, correspondence, data, evaluate, losses, trainer
 
 GOLDEN = Path(__file__).parent / "golden" / "train" / "losses.npz"
 # One set of options for every training test, so that they share one compilation.
@@ -318,3 +318,33 @@ def test_matching_probe_with_the_correspondence_loss_lowers_it():
     assert np.isfinite([first, last]).all() and 0 < last < first, records
     with pytest.raises(ValueError, match="--corr-layers"):
         matching_probe.run("tiny", 1, 1, 1e-3, (56, 42), 1, 8.0, 1, 1, corr_layers=[99])
+
+
+def test_correspondence_loss_in_the_trainer_adds_its_term_and_is_trained(tmp_path, capsys):
+    """--corr-weight W: the total is the plain loss plus W times the attention cross-entropy, logged as the
+    ``correspondence`` term, and a few steps lower that term; bad layers are refused before anything is written."""
+    cfg = config.tiny()
+    batch = data.training_batch(0, 0, 1, 3, (56, 42), patch=cfg.patch_size)
+    assert batch["corr_index"].shape == (1, 3, 12, 4)          # 3 frame pairs, 12 patches, 2x2 soft target
+    params = jax.tree_util.tree_map(jnp.asarray, model.init_params(cfg, seed=0))
+    plain, plain_terms = trainer.loss_fn(params, batch, cfg, 1.0)
+    corr = correspondence.attention_loss(cfg, 2.0, (0, 1))
+    total, terms = trainer.loss_fn(params, batch, cfg, 1.0, corr=corr)
+    assert 0.5 * np.log(12) < float(terms["correspondence"]) / 2.0 < 2 * np.log(12)   # near uniform at init
+    np.testing.assert_allclose(float(total), float(plain) + float(terms["correspondence"]), rtol=1e-5)
+
+    opts = trainer.TrainOptions(**{**TINY, "corr_weight": 2.0, "corr_layers": (0, 1)})
+    optimizer, step = trainer.compiled_step(cfg, opts)
+    state = optimizer.init(params)
+    history = []
+    for _ in range(8):
+        params, state, metrics = step(params, state, batch)
+        history.append(float(metrics["correspondence"]))
+    assert history[-1] < 0.96 * history[0] and all(np.diff(history) < 0), history
+    assert trainer.step_memory(opts)["batch_bytes"] > trainer.step_memory(
+        trainer.TrainOptions(**TINY))["batch_bytes"]                                   # the targets are in the batch
+
+    code = cli.main(["--preset", "tiny", "--steps", "1", "--corr-weight", "1", "--corr-layers", "7",
+                     "--out", str(tmp_path / "r"), "--no-progress"])
+    assert code == 2 and "--corr-layers [7]" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()

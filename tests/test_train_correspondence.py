@@ -138,3 +138,30 @@ def test_layer_and_head_choices_are_checked():
             corr.chosen_layers(cfg, bad)
     with pytest.raises(ValueError, match="--corr-heads"):
         corr.chosen_heads(cfg, (cfg.num_heads,))
+
+
+@pytest.mark.parametrize("shift", [-2, 1, 3])
+def test_offset_features_of_a_rolled_copys_exact_attention_give_the_shift_on_the_torus(shift):
+    """Frame 1's patch (r, c) attending only to frame 0's (r, c - shift mod columns): every query, the wrapped
+    columns included, agrees on dx = -shift (mod columns), dy = 0; uniform attention gives all zeros."""
+    grid, special, frames = (3, 8), 2, 2
+    p = grid[0] * grid[1]
+    n = special + p
+    logits = np.full((1, 2, frames * n, frames * n), -1e9, np.float32)
+    rows, cols = np.divmod(np.arange(p), grid[1])
+    match = rows * grid[1] + (cols - shift) % grid[1]
+    logits[0, :, n + special + np.arange(p), special + match] = 0.0
+    f = np.asarray(corr.attention_offset_features(jnp.asarray(logits), frames, special, (0, 1), grid))[0]
+    angle = -2 * np.pi * shift / grid[1]
+    np.testing.assert_allclose(f, [np.cos(angle), np.sin(angle), 1.0, 0.0], atol=1e-6)
+    uniform = corr.attention_offset_features(jnp.zeros((1, 2, frames * n, frames * n)), frames, special, (0,), grid)
+    np.testing.assert_allclose(np.asarray(uniform), 0.0, atol=1e-6)
+
+
+def test_matching_probe_readout_is_trained_and_reported():
+    from evict3r_jax.train import matching_probe
+
+    records = matching_probe.run("tiny", steps=2, batch=2, lr=1e-2, size=(56, 42), max_shift=1, degrees=8.0,
+                                 held_out_batches=1, every=1, readout=True)
+    values = [r["held_out_readout_rotation"] for r in records]
+    assert all(np.isfinite(v) for v in values) and values[0] != values[-1]   # its parameters are trained

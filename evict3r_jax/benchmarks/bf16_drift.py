@@ -85,8 +85,8 @@ def _ordered_cache(kv: cache.KVCache, tokens_per_frame: int) -> tuple[np.ndarray
 
 def jax_taps(params: dict, cfg: ModelConfig, frames: np.ndarray, dtype=jnp.float32, *, policy: str = "none",
              budget: Budget | None = None) -> dict:
-    """Every tap of a JAX stream (lists over frames; the cache taps of the last frame), and, under a ``budget``,
-    ``retained`` [L, frames, tokens] after the last frame."""
+    """Every tap of a JAX stream (lists over frames; the cache taps of the last frame, without a budget), and,
+    under a ``budget``, ``retained`` [L, frames, tokens] after the last frame instead of the cache taps."""
     n, h, w, _ = frames.shape
     dtype = jnp.dtype(dtype)
     if dtype != jnp.float32:
@@ -115,10 +115,11 @@ def jax_taps(params: dict, cfg: ModelConfig, frames: np.ndarray, dtype=jnp.float
         taps["camera_input"].append(lay[-1, 0])
         for k in OUTPUTS:
             taps[k].append(np.asarray(out[k]))
-    ks, vs = _ordered_cache(state.kv, cfg.tokens_per_frame(h, w))
-    for l in range(cfg.depth):
-        taps[f"cache_k/{l}"], taps[f"cache_v/{l}"] = [ks[l]], [vs[l]]
-    if budget is not None:
+    if budget is None:  # under a budget the layers keep different tokens (and bf16 others than f32): no cache taps
+        ks, vs = _ordered_cache(state.kv, cfg.tokens_per_frame(h, w))
+        for l in range(cfg.depth):
+            taps[f"cache_k/{l}"], taps[f"cache_v/{l}"] = [ks[l]], [vs[l]]
+    else:
         taps["retained"] = np.asarray(cache.retained_token_mask(state.kv, n, cfg.tokens_per_frame(h, w)))
     return taps
 
@@ -206,6 +207,17 @@ def tap_errors(low: dict, ref: dict, names: list[str]) -> dict[str, float]:
     return {k: streaming.rel_err(np.stack(low[k]), np.stack(ref[k])) for k in names if low.get(k)}
 
 
+def rms_rel_err(low, ref) -> float:
+    """||bf16 - f32|| / ||f32|| over all elements: the error of the whole tensor, where ``rel_err`` is that of its
+    one worst element (a single rounding draw, which decides the max-based figure of a small output)."""
+    low, ref = np.asarray(low, np.float64), np.asarray(ref, np.float64)
+    return float(np.linalg.norm(low - ref) / max(np.linalg.norm(ref), 1e-30))
+
+
+def output_rms_errors(low: dict, ref: dict) -> dict[str, float]:
+    return {k: rms_rel_err(np.stack(low[k]), np.stack(ref[k])) for k in OUTPUTS}
+
+
 def per_frame_errors(low: dict, ref: dict, name: str) -> list[float]:
     """How the error of one tap grows along the stream: rel_err frame by frame."""
     return [streaming.rel_err(a, b) for a, b in zip(low[name], ref[name])]
@@ -240,7 +252,7 @@ def run(cfg: ModelConfig, *, height: int, width: int, frames: int, seed: int = 0
     config_lib.check_image_size(cfg, height, width)
     imgs = streaming.random_frames(frames, height, width, seed + 1)
     names = tap_names(cfg)
-    result: dict = dict(height=height, width=width, frames=frames)
+    result: dict = dict(height=height, width=width, frames=frames, seed=seed)
     torch_model = None
     if upstream_src:
         import torch
@@ -253,6 +265,7 @@ def run(cfg: ModelConfig, *, height: int, width: int, frames: int, seed: int = 0
     ref = jax_taps(params, cfg, imgs)
     low = jax_taps(params, cfg, imgs, jnp.bfloat16)
     result["jax"] = tap_errors(low, ref, names)
+    result["jax_rms"] = output_rms_errors(low, ref)
     last = f"global/{cfg.depth - 1}"
     result["jax_per_frame"] = {k: per_frame_errors(low, ref, k) for k in (last, "pose_enc")}
     del ref, low
@@ -260,6 +273,7 @@ def run(cfg: ModelConfig, *, height: int, width: int, frames: int, seed: int = 0
         ref = upstream_taps(torch_model, cfg, imgs, bf16=False)
         low = upstream_taps(torch_model, cfg, imgs, bf16=True)
         result["upstream"] = tap_errors(low, ref, names)
+        result["upstream_rms"] = output_rms_errors(low, ref)
         result["upstream_per_frame"] = {k: per_frame_errors(low, ref, k) for k in (last, "pose_enc")}
         del ref, low
     if budget is not None:
@@ -267,6 +281,7 @@ def run(cfg: ModelConfig, *, height: int, width: int, frames: int, seed: int = 0
         ref = jax_taps(params, cfg, imgs, policy="evict3r", budget=b)
         low = jax_taps(params, cfg, imgs, jnp.bfloat16, policy="evict3r", budget=b)
         result["budget"] = dict(fraction=budget, outputs=tap_errors(low, ref, list(OUTPUTS)),
+                                outputs_rms=output_rms_errors(low, ref),
                                 overlap=retained_overlap(low["retained"], ref["retained"]))
     print_fn(format_report(result))
     return result
@@ -274,7 +289,9 @@ def run(cfg: ModelConfig, *, height: int, width: int, frames: int, seed: int = 0
 
 def format_report(r: dict) -> str:
     lines = [f"bf16 against float32, tensor by tensor: {r['frames']} frames of {r['width']}x{r['height']} (W x H); "
-             "max |bf16 - f32| / max |f32| over all frames", format_table(r["jax"], r.get("upstream"))]
+             "max |bf16 - f32| / max |f32| over all frames", format_table(r["jax"], r.get("upstream")),
+             "the outputs' error as ||bf16 - f32|| / ||f32|| over all elements",
+             format_table(r["jax_rms"], r.get("upstream_rms"))]
     for side in ("jax", "upstream"):
         if f"{side}_per_frame" in r:
             for k, errs in r[f"{side}_per_frame"].items():
@@ -288,6 +305,19 @@ def format_report(r: dict) -> str:
     return "\n".join(lines)
 
 
+def seeds_summary(results: list[dict]) -> str:
+    """Ours over upstream's error per output and seed (max-based and rms), and their geometric means: the
+    comparison one rounding draw cannot decide."""
+    lines = ["ours / upstream per output over seeds (max-based; rms), geometric mean last",
+             "| output | " + " | ".join(f"seed {r['seed']}" for r in results) + " | geo. mean |",
+             "|---|" + "---|" * (len(results) + 1)]
+    for k in OUTPUTS:
+        ratios = [(r["jax"][k] / r["upstream"][k], r["jax_rms"][k] / r["upstream_rms"][k]) for r in results]
+        geo = np.exp(np.mean(np.log(ratios), axis=0))
+        lines.append(f"| {k} | " + " | ".join(f"{a:.2f}; {b:.2f}" for a, b in ratios) + f" | {geo[0]:.2f}; {geo[1]:.2f} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -295,7 +325,10 @@ def main(argv=None) -> int:
     ap.add_argument("--height", type=int, default=392)
     ap.add_argument("--width", type=int, default=518)
     ap.add_argument("--frames", type=int, default=16)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="seed of the weights (frames: seed + 1)")
+    ap.add_argument("--seeds", type=lambda t: [int(x) for x in t.split(",")],
+                    help="several seeds, comma-separated: each one's report, then ours / upstream per output and "
+                         "seed (needs --upstream-src)")
     ap.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     ap.add_argument("--upstream-src", help="upstream StreamVGGT src/ folder (without it: JAX side only)")
     ap.add_argument("--budget", type=float, help="also stream under evict3r with this fraction P of the tokens")
@@ -304,12 +337,18 @@ def main(argv=None) -> int:
     cfg = config_lib.preset(args.preset)
     if cfg.with_track_head:
         cfg = cfg.replace(with_track_head=False)  # upstream's inference here runs without the track head
+    if args.seeds and not args.upstream_src:
+        ap.error("--seeds compares with upstream: give --upstream-src")
     try:
-        r = run(cfg, height=args.height, width=args.width, frames=args.frames, seed=args.seed,
-                upstream_src=args.upstream_src, threads=args.threads, budget=args.budget)
+        rs = [run(cfg, height=args.height, width=args.width, frames=args.frames, seed=seed,
+                  upstream_src=args.upstream_src, threads=args.threads, budget=args.budget)
+              for seed in (args.seeds or [args.seed])]
     except (ValueError, FileNotFoundError) as e:
         print(f"bf16_drift: {e}", file=sys.stderr)
         return 2
+    r = rs[0] if len(rs) == 1 else rs
+    if len(rs) > 1:
+        print(seeds_summary(rs))
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(r, fh, indent=1)

@@ -37,6 +37,14 @@ def pair(kind):
     return parse
 
 
+def ints(text: str) -> tuple[int, ...]:
+    """An argparse type for comma-separated integers."""
+    try:
+        return tuple(int(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers (got {text!r})") from None
+
+
 def _span(text: str) -> tuple[float, float]:
     low, high = pair(float)(text)
     if not 0 < low <= high <= 1:
@@ -68,6 +76,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="regress the normalised targets directly instead of upstream's scale-and-shift fit")
     p.add_argument("--camera-weight", type=WEIGHT, default=d.camera_weight,
                    help="weight of the camera loss term (default %(default)s, upstream's)")
+    p.add_argument("--corr-weight", type=WEIGHT, default=d.corr_weight,
+                   help="weight of the correspondence loss on the global attention (train.correspondence; "
+                        "default 0: none)")
+    p.add_argument("--corr-layers", type=ints, default=None,
+                   help="global layers it supervises, comma-separated (default the middle one)")
+    p.add_argument("--corr-heads", type=ints, default=None, help="heads it supervises (default all)")
     p.add_argument("--freeze", default="", help=f"comma-separated groups {sorted(trainer.FREEZE_GROUPS)} "
                                                 "or params-tree prefixes that get no update")
     p.add_argument("--seed", type=int, default=d.seed, help="init and data seed")
@@ -86,7 +100,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         preset=args.preset, init=args.init, steps=args.steps, batch=args.batch, frames=args.frames,
         size=args.size, span=args.span, lr=args.lr, min_lr_ratio=args.min_lr_ratio, warmup=args.warmup,
         weight_decay=args.weight_decay, clip_norm=args.clip_norm, scale_anchor=args.scale_anchor, fit=not args.no_fit,
-        camera_weight=args.camera_weight,
+        camera_weight=args.camera_weight, corr_weight=args.corr_weight, corr_layers=args.corr_layers,
+        corr_heads=args.corr_heads,
         freeze=tuple(f for f in args.freeze.split(",") if f), seed=args.seed, out=args.out,
         checkpoint_every=args.checkpoint_every, log_every=args.log_every, progress=not args.no_progress,
         stop_at=args.stop_at)

@@ -144,6 +144,26 @@ def chosen_heads(cfg: ModelConfig, heads: Sequence[int]) -> tuple[int, ...]:
     return chosen
 
 
+@dataclass(frozen=True)
+class AttentionLoss:
+    """The correspondence loss of a training run: its ``weight`` in the total, the global ``layers`` and
+    ``heads`` it supervises (checked, see :func:`attention_loss`)."""
+
+    weight: float
+    layers: tuple[int, ...]
+    heads: tuple[int, ...]
+
+
+def attention_loss(cfg: ModelConfig, weight: float, layers: Sequence[int] | None = None,
+                   heads: Sequence[int] | None = None) -> AttentionLoss | None:
+    """The checked settings (layers default to the middle one, heads to all), or None at weight 0 (no loss)."""
+    if not (np.isfinite(weight) and weight >= 0):
+        raise ValueError(f"--corr-weight must be a finite number >= 0, got {weight}")
+    chosen_layers_ = chosen_layers(cfg, layers)
+    chosen_heads_ = chosen_heads(cfg, range(cfg.num_heads) if heads is None else heads)
+    return AttentionLoss(float(weight), chosen_layers_, chosen_heads_) if weight > 0 else None
+
+
 def attention_cross_entropy(logits: Float[Array, "b h m m"], index: Int[Array, "b k p 4"],
                             weight: Float[Array, "b k p 4"], frames: int, special: int,
                             heads: Sequence[int]) -> Float[Array, ""]:
@@ -177,3 +197,23 @@ def attention_tap(index: Int[Array, "b k p 4"], weight: Float[Array, "b k p 4"],
                             lambda x: jnp.zeros((), jnp.float32), logits)
 
     return tap
+
+
+def attention_offset_features(logits: Float[Array, "b h m m"], frames: int, special: int, heads: Sequence[int],
+                              grid_hw: tuple[int, int]) -> Float[Array, "b 4"]:
+    """Where frame 1's patch queries look in frame 0, as the circular mean of (key - query) patch offsets:
+    [cos, sin] of 2 pi dx / columns and of 2 pi dy / rows, averaged over frame 1's patch queries, ``heads`` and the
+    attention over frame 0's patch keys (softmax restricted to them). Circular, because a rolled copy's wrapped
+    columns find their match k - columns away: on the torus every query agrees on the shift k, where a plain mean
+    of the offsets cancels. One feature vector per clip of ``frames`` >= 2 frames; ``grid_hw`` the patch grid."""
+    b, h, m, _ = logits.shape
+    n = m // frames
+    x = logits.reshape(b, h, frames, n, frames, n)[:, :, 1, special:, 0, special:][:, np.asarray(heads)]
+    prob = jax.nn.softmax(x, axis=-1)                    # [b, heads, p (frame 1 queries), p (frame 0 keys)]
+    rows, cols = np.meshgrid(np.arange(grid_hw[0]), np.arange(grid_hw[1]), indexing="ij")
+    features = []
+    for position, size in ((cols.ravel(), grid_hw[1]), (rows.ravel(), grid_hw[0])):
+        phase = 2 * np.pi * (position[None, :] - position[:, None]) / size   # [query, key]
+        for wave in (np.cos(phase), np.sin(phase)):
+            features.append(jnp.einsum("bhqk,qk->b", prob, jnp.asarray(wave, prob.dtype)) / (len(heads) * x.shape[2]))
+    return jnp.stack(features, -1)

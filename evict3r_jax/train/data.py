@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from evict3r_jax import geometry, scenes
+from evict3r_jax.train import correspondence
 
 TRAIN_SEED_BASE = 1_000_000
 SEEDS_PER_RUN = 10_000_000
@@ -42,11 +43,15 @@ def clip_span(rng: np.random.Generator, span: tuple[float, float] | None) -> flo
 
 
 def training_batch(run_seed: int, step: int, batch: int, frames: int, size: tuple[int, int],
-                   span: tuple[float, float] | None = None) -> dict[str, np.ndarray]:
-    """Batch of ``batch`` random sequences of ``frames`` frames at ``size`` = (width, height) for one step."""
+                   span: tuple[float, float] | None = None, patch: int | None = None) -> dict[str, np.ndarray]:
+    """Batch of ``batch`` random sequences of ``frames`` frames at ``size`` = (width, height) for one step; with
+    ``patch``, also each clip's correspondence targets (``correspondence.target_arrays``) at that patch size."""
     seeds = [training_seed(run_seed, step, i, batch) for i in range(batch)]
-    items = [sequence_arrays(scenes.random_sequence(seed, frames, size, span=clip_span(clip_rng(seed), span)))
-             for seed in seeds]
+    sequences = [scenes.random_sequence(seed, frames, size, span=clip_span(clip_rng(seed), span)) for seed in seeds]
+    items = [sequence_arrays(seq) for seq in sequences]
+    if patch is not None:
+        for item, seq in zip(items, sequences):
+            item.update(correspondence.target_arrays(correspondence.correspondence_targets(seq, patch)))
     return {key: np.stack([item[key] for item in items]) for key in items[0]}
 
 

@@ -32,7 +32,7 @@ from jaxtyping import Array, Float
 
 from evict3r_jax import config, geometry, model, scenes
 from evict3r_jax.train import correspondence, losses
-from evict3r_jax.train.cli import pair
+from evict3r_jax.train.cli import ints, pair
 
 TRAIN_SEEDS = 7_000_000     # scene seeds of training pairs: this + step * batch + index
 HELD_OUT_SEEDS = 3_000_000  # of held-out pairs: this + k * batch + index, below every training seed
@@ -83,13 +83,37 @@ def rotation_loss(pred: Float[Array, "b 2 9"], target: Float[Array, "b 2 9"]) ->
     return losses.huber(pred[:, 1:, 3:7], target[:, 1:, 3:7])
 
 
+def readout_init(seed: int, hidden: int = 32) -> dict:
+    """The relative-position read-out's parameters: a one-hidden-layer MLP from the four offset features
+    (``correspondence.attention_offset_features``) to frame 1's rotation quaternion; its output starts at 0."""
+    w1 = np.random.default_rng([seed, 1]).normal(0.0, 1.0, (4, hidden)).astype(np.float32)
+    return {"w1": jnp.asarray(w1), "b1": jnp.zeros(hidden), "w2": jnp.zeros((hidden, 4)), "b2": jnp.zeros(4)}
+
+
+def readout_rotation(r: dict, features: Float[Array, "b 4"]) -> Float[Array, "b 4"]:
+    return jax.nn.gelu(features @ r["w1"] + r["b1"]) @ r["w2"] + r["b2"]
+
+
+def readout_tap(r: dict, target: Float[Array, "b 2 9"], cfg, layer: int, heads: Sequence[int], grid_hw):
+    """An ``aggregator.AttentionTap``: in global ``layer``, the rotation loss of the read-out of frame 1's
+    attention offsets over frame 0 (frame 1's rotation predicted from where its patches look); 0 elsewhere."""
+    def loss(logits):
+        features = correspondence.attention_offset_features(logits, 2, cfg.num_special_tokens, heads, grid_hw)
+        return losses.huber(readout_rotation(r, features), target[:, 1, 3:7])
+
+    return lambda logits, l: jax.lax.cond(l == layer, loss, lambda x: jnp.zeros((), jnp.float32), logits)
+
+
 def run(preset: str, steps: int, batch: int, lr: float, size: tuple[int, int], max_shift: int, degrees: float,
         held_out_batches: int, every: int, seed: int = 0, out=None, corr_weight: float = 0.0,
-        corr_layers: Sequence[int] | None = None, corr_heads: Sequence[int] | None = None) -> list[dict]:
+        corr_layers: Sequence[int] | None = None, corr_heads: Sequence[int] | None = None,
+        readout: bool = False) -> list[dict]:
     """Train ``preset`` from random weights on the probe's task; one record (also printed to ``out``, default
     stdout) at the start and every ``every`` steps. ``corr_weight`` > 0 adds the correspondence loss on the
     global attention (``train.correspondence``) in ``corr_layers`` (default the middle one) and ``corr_heads``
-    (default all); the records then carry its held-out value (``held_out_correspondence``) whatever the weight."""
+    (default all); the records then carry its held-out value (``held_out_correspondence``) whatever the weight.
+    ``readout`` adds the relative-position read-out (:func:`readout_tap`, in the first of ``corr_layers``, over
+    ``corr_heads``) and its rotation loss to the trained loss; the records carry ``held_out_readout_rotation``."""
     out = sys.stdout if out is None else out
     cfg = config.preset(preset)
     patch = cfg.patch_size
@@ -99,23 +123,27 @@ def run(preset: str, steps: int, batch: int, lr: float, size: tuple[int, int], m
         raise ValueError(f"--shift must be between 1 and {size[0] // patch - 1} patches at width {size[0]}")
     layers = correspondence.chosen_layers(cfg, corr_layers)
     heads = correspondence.chosen_heads(cfg, range(cfg.num_heads) if corr_heads is None else corr_heads)
+    grid_hw = (size[1] // patch, size[0] // patch)
     if not (np.isfinite(corr_weight) and corr_weight >= 0):
         raise ValueError(f"--corr-weight must be a finite number >= 0, got {corr_weight}")
-    params = jax.tree_util.tree_map(jnp.asarray, model.init_params(cfg, seed=seed))
+    params = (jax.tree_util.tree_map(jnp.asarray, model.init_params(cfg, seed=seed)), readout_init(seed))
     optimizer = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(lr, b1=0.9, b2=0.95, weight_decay=0.0))
     opt_state = optimizer.init(params)
-    forward = jax.jit(lambda p, x: model.forward(p, x, cfg=cfg)["pose_enc"])
+    forward = jax.jit(lambda p, x: model.forward(p[0], x, cfg=cfg)["pose_enc"])
 
-    def losses_of(p, images, target, corr):
-        tap = correspondence.attention_tap(corr["corr_index"], corr["corr_weight"], cfg, 2, layers, heads)
-        out = model.clip_forward(p, images, cfg=cfg, attention_tap=tap)
-        return losses.camera_loss(out["pose_enc"], target), out["attention_tap"]
+    def corr_tap(corr):
+        return correspondence.attention_tap(corr["corr_index"], corr["corr_weight"], cfg, 2, layers, heads)
+
+    def tapped(p, images, tap):
+        return model.clip_forward(p[0], images, cfg=cfg, attention_tap=tap)
 
     def loss(p, images, target, corr):
-        if corr_weight == 0:  # the camera loss alone: no tap in the trained forward
-            return losses.camera_loss(model.clip_forward(p, images, cfg=cfg)["pose_enc"], target)
-        camera, attention = losses_of(p, images, target, corr)
-        return camera + corr_weight * attention
+        taps = ([(corr_weight, corr_tap(corr))] if corr_weight > 0 else []) + (
+            [(1.0, readout_tap(p[1], target, cfg, layers[0], heads, grid_hw))] if readout else [])
+        if not taps:  # the camera loss alone: no tap in the trained forward
+            return losses.camera_loss(model.clip_forward(p[0], images, cfg=cfg)["pose_enc"], target)
+        out = tapped(p, images, lambda logits, l: sum(w * tap(logits, l) for w, tap in taps))
+        return losses.camera_loss(out["pose_enc"], target) + out["attention_tap"]
 
     @jax.jit
     def train_step(p, state, images, target, corr):
@@ -123,7 +151,9 @@ def run(preset: str, steps: int, batch: int, lr: float, size: tuple[int, int], m
         updates, state = optimizer.update(grads, state, p)
         return optax.apply_updates(p, updates), state, value
 
-    held_corr = jax.jit(lambda p, images, target, corr: losses_of(p, images, target, corr)[1])
+    held_corr = jax.jit(lambda p, images, corr: tapped(p, images, corr_tap(corr))["attention_tap"])
+    held_readout = jax.jit(lambda p, images, target: tapped(
+        p, images, readout_tap(p[1], target, cfg, layers[0], heads, grid_hw))["attention_tap"])
     held = [probe_batch(k, batch, size, patch, max_shift, degrees, held_out=True, with_correspondence=True)
             for k in range(held_out_batches)]
     targets = np.concatenate([t for _, t, _ in held])
@@ -132,13 +162,16 @@ def run(preset: str, steps: int, batch: int, lr: float, size: tuple[int, int], m
 
     def measure(step: int, train_loss: float | None, seconds: float) -> dict:
         rot = np.mean([float(rotation_loss(forward(params, x), t)) for x, t, _ in held])
-        corr = np.mean([float(held_corr(params, x, t, c)) for x, t, c in held])
+        corr = np.mean([float(held_corr(params, x, c)) for x, _, c in held])
         images = jnp.asarray(held[0][0])
         still = images.at[:, 1].set(images[:, 0])
         moved = float(jnp.abs(forward(params, images)[:, 1, 3:7] - forward(params, still)[:, 1, 3:7]).mean())
         record = dict(step=step, train_loss=train_loss, held_out_rotation=float(rot), constant=constant,
-                      image_dependence=moved, held_out_correspondence=float(corr), corr_weight=corr_weight,
-                      seconds=round(seconds, 1))
+                      image_dependence=moved, held_out_correspondence=float(corr), corr_weight=corr_weight)
+        if readout:
+            record["held_out_readout_rotation"] = float(np.mean([float(held_readout(params, x, t))
+                                                                 for x, t, _ in held]))
+        record["seconds"] = round(seconds, 1)
         print(json.dumps(record), file=out, flush=True)
         return record
 
@@ -150,10 +183,6 @@ def run(preset: str, steps: int, batch: int, lr: float, size: tuple[int, int], m
         if (step + 1) % every == 0 or step + 1 == steps:
             records.append(measure(step + 1, float(value), time.perf_counter() - start))
     return records
-
-
-def ints(text: str) -> list[int]:
-    return [int(part) for part in text.split(",") if part.strip()]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -173,12 +202,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--corr-layers", type=ints, default=None, help="global layers it supervises, comma-separated "
                     "(default the middle one)")
     ap.add_argument("--corr-heads", type=ints, default=None, help="heads it supervises (default all)")
+    ap.add_argument("--readout", action="store_true", help="also train a relative-position read-out: frame 1's "
+                    "rotation from where its patches attend in frame 0 (first --corr-layers layer, --corr-heads)")
     a = ap.parse_args(argv)
     if a.steps < 1 or a.batch < 1 or a.held_out < 1 or a.every < 1:
         ap.error("--steps, --batch, --held-out and --every must be positive")
     try:
         run(a.preset, a.steps, a.batch, a.lr, a.size, a.shift, a.degrees, a.held_out, a.every, a.seed,
-            corr_weight=a.corr_weight, corr_layers=a.corr_layers, corr_heads=a.corr_heads)
+            corr_weight=a.corr_weight, corr_layers=a.corr_layers, corr_heads=a.corr_heads,
+            readout=a.readout)
     except ValueError as error:
         ap.error(str(error))
     return 0

@@ -28,7 +28,7 @@ import orbax.checkpoint as ocp
 
 from evict3r_jax import config, model
 from evict3r_jax.trees import tree_bytes
-from evict3r_jax.train import data, losses
+from evict3r_jax.train import correspondence, data, losses
 
 logger = logging.getLogger(__name__)
 
@@ -60,6 +60,9 @@ class TrainOptions:
         prediction's scale must be held, see losses.streamvggt_loss).
       fit: upstream's scale-and-shift fit in the dense terms (False: direct regression, see losses).
       camera_weight: weight of the camera term (upstream's 20; see losses.streamvggt_loss).
+      corr_weight, corr_layers, corr_heads: the correspondence loss on the global attention
+        (``train.correspondence``, from the generator's exact geometry): its weight (0: none), the global layers
+        (None: the middle one) and heads (None: all) it supervises.
       freeze: parameter groups (FREEZE_GROUPS keys or tree prefixes) that get no update.
       out: run directory (checkpoints/, metrics.jsonl, options.json); checkpoint_every, keep: orbax cadence.
       stop_at: end this invocation after that step, with a checkpoint (run the same command again to go on):
@@ -83,6 +86,9 @@ class TrainOptions:
     scale_anchor: float = 1.0
     fit: bool = True
     camera_weight: float = losses.TERM_WEIGHTS["camera"]
+    corr_weight: float = 0.0
+    corr_layers: tuple[int, ...] | None = None
+    corr_heads: tuple[int, ...] | None = None
     freeze: tuple[str, ...] = ()
     seed: int = 0
     out: str = "runs/train"
@@ -137,15 +143,29 @@ def make_optimizer(opts: TrainOptions, params: dict) -> optax.GradientTransforma
     return optax.apply_if_finite(labelled, max_consecutive_errors=50)
 
 
+def attention_loss(opts: TrainOptions, cfg: config.ModelConfig) -> correspondence.AttentionLoss | None:
+    return correspondence.attention_loss(cfg, opts.corr_weight, opts.corr_layers, opts.corr_heads)
+
+
 def loss_fn(params: dict, batch: dict, cfg: config.ModelConfig, scale_anchor: float = 0.0, fit: bool = True,
-            camera_weight: float = losses.TERM_WEIGHTS["camera"]):
+            camera_weight: float = losses.TERM_WEIGHTS["camera"], corr: correspondence.AttentionLoss | None = None):
+    """The total loss and its terms; with ``corr``, the correspondence term (weighted) read from the clip
+    forward's global attention logits (the batch then carries corr_index, corr_weight)."""
     target = losses.normalise_targets(batch["depth"], batch["world_points"], batch["pose_enc"], batch["valid"])
-    pred = model.forward(params, batch["images"], cfg=cfg)
-    return losses.streamvggt_loss(pred, target, scale_anchor, fit, camera_weight)
+    if corr is None:
+        return losses.streamvggt_loss(model.forward(params, batch["images"], cfg=cfg), target, scale_anchor, fit,
+                                      camera_weight)
+    tap = correspondence.attention_tap(batch["corr_index"], batch["corr_weight"], cfg, batch["images"].shape[1],
+                                       corr.layers, corr.heads)
+    pred = model.clip_forward(params, batch["images"], cfg=cfg, attention_tap=tap)
+    loss, terms = losses.streamvggt_loss(pred, target, scale_anchor, fit, camera_weight)
+    term = corr.weight * pred["attention_tap"]
+    return loss + term, {**terms, "correspondence": term}
 
 
 def make_train_step(cfg: config.ModelConfig, optimizer: optax.GradientTransformation, scale_anchor: float = 0.0,
-                    fit: bool = True, freeze=(), camera_weight: float = losses.TERM_WEIGHTS["camera"]):
+                    fit: bool = True, freeze=(), camera_weight: float = losses.TERM_WEIGHTS["camera"],
+                    corr: correspondence.AttentionLoss | None = None):
     """jit-compiled ``(params, opt_state, batch) -> (params, opt_state, metrics)``; params and state donated.
     The ``freeze`` groups (as for make_optimizer) enter the loss through ``stop_gradient``: no backward pass runs
     into them and their gradients are zeros, so a frozen encoder keeps neither activations nor gradients for
@@ -156,7 +176,7 @@ def make_train_step(cfg: config.ModelConfig, optimizer: optax.GradientTransforma
         if prefixes:
             params = jax.tree_util.tree_map_with_path(
                 lambda path, x: jax.lax.stop_gradient(x) if _path_name(path).startswith(prefixes) else x, params)
-        return loss_fn(params, batch, cfg, scale_anchor, fit, camera_weight)
+        return loss_fn(params, batch, cfg, scale_anchor, fit, camera_weight, corr)
 
     def step(params, opt_state, batch):
         (loss, terms), grads = jax.value_and_grad(frozen_loss, has_aux=True)(params, batch)
@@ -171,7 +191,8 @@ def make_train_step(cfg: config.ModelConfig, optimizer: optax.GradientTransforma
 @functools.lru_cache(maxsize=8)
 def _compiled_step(cfg: config.ModelConfig, opts: TrainOptions):
     optimizer = make_optimizer(opts, model.abstract_params(cfg))
-    return optimizer, make_train_step(cfg, optimizer, opts.scale_anchor, opts.fit, opts.freeze, opts.camera_weight)
+    return optimizer, make_train_step(cfg, optimizer, opts.scale_anchor, opts.fit, opts.freeze, opts.camera_weight,
+                                      attention_loss(opts, cfg))
 
 
 def compiled_step(cfg: config.ModelConfig, opts: TrainOptions):
@@ -197,7 +218,11 @@ def step_memory(opts: TrainOptions) -> dict[str, int]:
              "world_points": jax.ShapeDtypeStruct((b, s, height, width, 3), jnp.float32),
              "valid": jax.ShapeDtypeStruct((b, s, height, width), jnp.bool_),
              "pose_enc": jax.ShapeDtypeStruct((b, s, 9), jnp.float32)}
-    step = make_train_step(cfg, optimizer, opts.scale_anchor, opts.fit, opts.freeze, opts.camera_weight)
+    corr = attention_loss(opts, cfg)
+    if corr is not None:
+        batch.update({k: jax.ShapeDtypeStruct((b, *shape), dtype) for k, (shape, dtype)
+                      in correspondence.target_shapes(s, opts.size, cfg.patch_size).items()})
+    step = make_train_step(cfg, optimizer, opts.scale_anchor, opts.fit, opts.freeze, opts.camera_weight, corr)
     opt_state = jax.eval_shape(optimizer.init, abstract)
     compiled = step.lower(abstract, opt_state, batch).compile()
     stats = compiled.memory_analysis()
@@ -277,6 +302,7 @@ def train(opts: TrainOptions) -> dict:
     last logged metrics, the config and the step reached."""
     cfg = config.preset(opts.preset)
     out = Path(opts.out)
+    patch = None if attention_loss(opts, cfg) is None else cfg.patch_size   # checked before anything is written
     check_options(opts, out)
     manager = _manager(opts)
     optimizer, step_fn = compiled_step(cfg, opts)
@@ -292,7 +318,7 @@ def train(opts: TrainOptions) -> dict:
     t0 = time.perf_counter()
     with log_path.open("a") as log:
         for step in range(start, end):
-            batch = data.training_batch(opts.seed, step, opts.batch, opts.frames, opts.size, opts.span)
+            batch = data.training_batch(opts.seed, step, opts.batch, opts.frames, opts.size, opts.span, patch)
             params, opt_state, metrics = step_fn(params, opt_state, batch)
             done = step + 1
             if done % opts.log_every == 0 or done == opts.steps or done == start + 1:
