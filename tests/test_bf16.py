@@ -46,10 +46,11 @@ def our_stream(name, dtype):
     return {k: np.stack([np.asarray(o[k]) for o in outs]) for k in OUTPUTS}
 
 
-# At the golden's tiny size one rounding draw decides an output's error: measured, ours over upstream's is at most
-# 1.7 (tiny_conv depth: 7.4e-3 against 4.4e-3) while the per-tensor drift of the blocks is equal (bf16_drift).
-# The bar of "no larger for every output" is not met at this size; this bound keeps what holds from regressing.
+# At the golden's tiny size one rounding draw decides an output's max-based error: ours over upstream's is at most
+# 1.7 here (tiny_conv depth: 7.4e-3 against 4.4e-3) while over seeds the two are equal (test below, docs/parity.md).
+# This bound holds each single draw; the seeds' geometric mean holds the bar of "no larger than upstream's".
 DRIFT_RATIO_BOUND = 2.0
+SEEDS_GEOMEAN_BOUND = 1.1
 
 
 @pytest.mark.parametrize("name", ["tiny_conv", "tiny_dino"])
@@ -92,3 +93,31 @@ def test_bf16_keeps_the_retained_tokens_of_float32_under_a_budget():
     assert kept["float32"].sum() < len(frames) * n * cfg.depth  # the budget evicted something
     overlap = (kept["float32"] & kept["bfloat16"]).sum() / kept["float32"].sum()
     assert overlap >= 0.95, overlap
+
+
+def test_drift_tool_tables_every_tap_in_flow_order_and_the_budget_overlap():
+    from evict3r_jax import config
+    from evict3r_jax.benchmarks import bf16_drift
+
+    lines = []
+    r = bf16_drift.run(config.tiny_dino(), height=42, width=56, frames=2, budget=0.5, print_fn=lines.append)
+    assert list(r["jax"]) == bf16_drift.tap_names(config.tiny_dino())
+    assert all(0 < r["jax"][k] < 5e-2 for k in r["jax"])                     # bf16 rounding, not a broken path
+    assert all(0 < r["jax_rms"][k] <= r["jax"][k] * 2 for k in OUTPUTS)
+    assert 0.9 <= r["budget"]["overlap"]["all"] <= 1.0
+    assert "| cache_k/0 |" in lines[0] and "retained tokens in both runs" in lines[0]
+
+
+@pytest.mark.upstream
+def test_bf16_drift_over_seeds_is_no_larger_than_upstream_autocasts(upstream_src):
+    """The bar with the draw averaged out: over 4 seeds (weights and frames) of the DINOv2 tiny config, ours over
+    upstream's error per output, geometric mean, max-based and rms, at most SEEDS_GEOMEAN_BOUND."""
+    from evict3r_jax import config
+    from evict3r_jax.benchmarks import bf16_drift
+
+    rs = [bf16_drift.run(config.tiny_dino(), height=42, width=56, frames=4, seed=seed, upstream_src=upstream_src,
+                         print_fn=lambda _: None) for seed in range(4)]
+    for key in OUTPUTS:
+        ratios = [(r["jax"][key] / r["upstream"][key], r["jax_rms"][key] / r["upstream_rms"][key]) for r in rs]
+        geomean = np.exp(np.mean(np.log(ratios), axis=0))
+        assert (geomean <= SEEDS_GEOMEAN_BOUND).all(), (key, ratios)

@@ -123,10 +123,12 @@ def test_claim_table_runs_every_policy_at_a_tiny_size():
     cfg = config.tiny()
     result = claim.run_claim(model.init_params(cfg, seed=0), cfg, n_sequences=1, n_frames=6, size=(56, 42),
                              policies=("evict3r", "window"), fractions=(0.5, 0.2), log=lambda _: None)
-    assert set(result["mean"]) == {"none", "evict3r@0.5", "evict3r@0.2", "window@0.5", "window@0.2"}
-    full, small = result["mean"]["none"], result["mean"]["evict3r@0.2"]
-    assert full["agreement"] == 0.0 and small["peak_cache_bytes"] < full["peak_cache_bytes"]
-    assert "| evict3r | 0.2 |" in claim.markdown_table(result)
+    assert set(result["mean"]) == {"none", "frame0_only", "evict3r@0.5", "evict3r@0.2", "window@0.5", "window@0.2"}
+    full, small, anchor = (result["mean"][k] for k in ("none", "evict3r@0.2", "frame0_only"))
+    assert full["agreement"] == 0.0 and anchor["peak_cache_bytes"] < small["peak_cache_bytes"] < full["peak_cache_bytes"]
+    assert anchor["agreement"] > 0                        # random weights do read their cache
+    table = claim.markdown_table(result)
+    assert "| evict3r | 0.2 |" in table and "| frame 0 only | 0.167 |" in table
 
 
 def _upstream_layout_1b_shaped():

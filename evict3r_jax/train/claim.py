@@ -36,6 +36,10 @@ from evict3r_jax.train import data, evaluate
 POLICIES = ("evict3r", "evict3r_official", "uniform", "h2o", "random", "window")
 FRACTIONS = (0.5, 0.3, 0.2, 0.1)
 FULL = "none"
+# Frame 0 only: the "window" policy at a budget of one frame with no recent frames, so each frame attends to frame
+# 0 and itself. Against the full cache it says how much the cache is worth to the model, hence whether the policies
+# can differ at all.
+ANCHOR = "frame0_only"
 METRICS = ("abs_rel", "delta_1.25", "ate_pct_path", "acc", "comp", "agreement", "peak_cache_bytes")
 
 
@@ -76,11 +80,13 @@ def method_metrics(run: dict, full_depth: np.ndarray | None, seq, slot_bytes: in
 
 def run_claim(params, cfg, *, n_sequences: int = 8, n_frames: int = 64, size=(112, 84),
               policies: Sequence[str] = POLICIES, fractions: Sequence[float] = FRACTIONS, first_seed: int = 100,
-              temp: float = 1.5, log=print) -> dict:
-    """Per-sequence and mean metrics per method ("none" and "<policy>@<P>")."""
+              temp: float = 1.5, anchor: bool = True, log=print) -> dict:
+    """Per-sequence and mean metrics per method ("none", with ``anchor`` "frame0_only", and "<policy>@<P>")."""
     hw = (size[1], size[0])
     per_method: dict[str, list] = {}
     full_step = stream.make_step(cfg, policy=FULL)
+    anchor_step = stream.make_step(cfg, policy="window") if anchor else None
+    n = cfg.tokens_per_frame(*hw)
     sweep_steps = {p: sweep.make_sweep_step(cfg, p) for p in policies}
     started = time.time()
     for i in range(n_sequences):
@@ -90,6 +96,11 @@ def run_claim(params, cfg, *, n_sequences: int = 8, n_frames: int = 64, size=(11
         slot_bytes = budgets.bytes_per_slot(cfg, state.kv.dtype, state.eviction.cum.dtype)
         full = _stream(full_step, params, state, images)
         per_method.setdefault(FULL, []).append(method_metrics(full, None, seq, slot_bytes))
+        if anchor:
+            state = stream.init_state(cfg, hw, policy="window", budget=budgets.Budget.tokens(n), window=0,
+                                      horizon_frames=n_frames, camera_capacity_frames=n_frames)
+            run = _stream(anchor_step, params, state, images)
+            per_method.setdefault(ANCHOR, []).append(method_metrics(run, full["depth"], seq, slot_bytes))
         for policy in policies:
             states = sweep.init_sweep(cfg, hw, policy, [budgets.Budget.fraction(p, n_frames) for p in fractions],
                                       temps=[temp] * len(fractions), horizon_frames=n_frames,
@@ -115,7 +126,9 @@ def markdown_table(result: dict) -> str:
     rows = []
     for name, m in result["mean"].items():
         policy, _, p = name.partition("@")
-        rows.append(f"| {'full cache' if policy == FULL else policy} | {p or '1'} | {m['abs_rel']:.3f} | "
+        label = {FULL: "full cache", ANCHOR: "frame 0 only"}.get(policy, policy)
+        share = f"{1 / result['frames']:.3f}" if policy == ANCHOR else p or "1"
+        rows.append(f"| {label} | {share} | {m['abs_rel']:.3f} | "
                     f"{m['delta_1.25']:.3f} | {m['ate_pct_path']:.1f} | {m['acc']:.3f} | {m['comp']:.3f} | "
                     f"{m['agreement']:.4f} | {m['peak_cache_bytes'] / 2**20:.2f} MiB |")
     return head + "\n".join(rows) + "\n"
@@ -147,6 +160,10 @@ def plot(result: dict, path: str | Path | None = None, *, title: str | None = No
         ax.axhline(full[key], color="k", ls=":", lw=1)
         ax.scatter([full["peak_cache_bytes"] / 2**20], [full[key]], marker="*", s=150, c="k", zorder=3,
                    label="full cache")
+        if ANCHOR in result["mean"]:
+            anchor = result["mean"][ANCHOR]
+            ax.scatter([anchor["peak_cache_bytes"] / 2**20], [anchor[key]], marker="X", s=90, c="k", zorder=3,
+                       label="frame 0 only")
         ax.set_xlabel("peak KV-cache MiB (all layers)")
         ax.set_ylabel(label)
         ax.set_xlim(left=0)

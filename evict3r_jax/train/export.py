@@ -23,8 +23,9 @@ def run_options(run: Path) -> trainer.TrainOptions:
     saved = json.loads((run / "options.json").read_text())
     saved["size"] = tuple(saved["size"])
     saved["freeze"] = tuple(saved["freeze"])
-    if saved.get("span") is not None:
-        saved["span"] = tuple(saved["span"])
+    for field in ("span", "corr_layers", "corr_heads"):   # tuples, saved as JSON lists
+        if saved.get(field) is not None:
+            saved[field] = tuple(saved[field])
     return trainer.TrainOptions(**saved)
 
 
