@@ -196,8 +196,8 @@ def build_parser() -> argparse.ArgumentParser:
     frames.add_argument("--mode", default="crop", choices=("crop", "pad"), help="preprocessing as upstream "
                         "(default crop)")
     frames.add_argument("--size", type=_integer, default=None, help="model input width (crop) or side (pad), "
-                        "a multiple of 14 (default 518; for --example with the shipped weights 112, the 112x84 "
-                        "they were trained on)")
+                        "a multiple of 14 (default: 112 with the shipped weights, the width they were trained at; "
+                        "518 with --checkpoint or --random-weights)")
     frames.add_argument("--stride", type=_integer, default=1, help="keep every N-th frame (default 1)")
     frames.add_argument("--max-frames", type=_integer, default=None, help="stop after N frames")
     cache = run.add_argument_group("cache")
@@ -379,11 +379,11 @@ def _cmd_run_streams(args, parser, argv: Sequence[str], runner, progress: bool, 
         parser.error("the following arguments are required: --out")
     options = dict(_run_options(args), progress=progress, checkpoint_every=args.checkpoint_every, on_frame=live,
                    overwrite=args.overwrite)
-    if options["size"] is None:  # run_example picks the example's size; any other input: upstream's 518
+    if options["size"] is None:  # run_example picks the example's size itself
         if args.example:
             del options["size"]
         else:
-            options["size"] = runner.eio.DEFAULT_TARGET_SIZE
+            options["size"] = _default_size(options, runner)
     if args.example:
         summary = runner.run_example(args.out, n_frames=args.example_frames, **options)
     else:
@@ -402,10 +402,22 @@ def _cmd_run_many(args, parser, inputs: list[str], runner, progress: bool) -> in
     options = dict(_run_options(args), progress=progress, checkpoint_every=args.checkpoint_every,
                    overwrite=args.overwrite, rerun=args.rerun or args.rerun_spawn)
     if options["size"] is None:
-        options["size"] = runner.eio.DEFAULT_TARGET_SIZE
+        options["size"] = _default_size(options, runner)
     for summary in many.run_many(inputs, args.out, **options):
         _report(summary)
     return EXIT_OK
+
+
+def _default_size(options: dict, runner) -> int:
+    """The input width without --size: the shipped weights' training width when they are used, else 518; said in
+    the log when it is not upstream's 518."""
+    size = runner.default_run_size(checkpoint=options["checkpoint"], preset=options["preset"],
+                                   random_weights=options["random_weights"], track=options["track"] is not None)
+    if size != runner.eio.DEFAULT_TARGET_SIZE:
+        logging.getLogger("evict3r_jax.runner").info(
+            "no --size: frames are resized to %d wide, the width the shipped weights were trained at "
+            "(--size %d for upstream's input size)", size, runner.eio.DEFAULT_TARGET_SIZE)
+    return size
 
 
 def _report(summary: dict):

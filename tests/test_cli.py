@@ -230,11 +230,11 @@ def test_weights_without_a_checkpoint():
     with pytest.raises(runner.RunError, match="unknown preset 'nope'"):
         runner.resolve_config(None, "nope")
     assert pretrained.image_size() == (112, 84) and runner.example_size(112) == (112, 84)
-    assert runner.example_run_size() == runner.example_run_size(preset="small") == 112
-    assert runner.example_run_size(track=True) == runner.example_run_size(preset="small_track") == 112
-    assert runner.example_run_size(random_weights=True) == runner.example_run_size(preset="tiny") == 518
-    assert runner.example_run_size(checkpoint="ckpt") == 518
-    assert runner.example_run_size(model=shipped) == 112 and runner.example_run_size(model=random) == 518
+    assert runner.default_run_size() == runner.default_run_size(preset="small") == 112
+    assert runner.default_run_size(track=True) == runner.default_run_size(preset="small_track") == 112
+    assert runner.default_run_size(random_weights=True) == runner.default_run_size(preset="tiny") == 518
+    assert runner.default_run_size(checkpoint="ckpt") == 518
+    assert runner.default_run_size(model=shipped) == 112 and runner.default_run_size(model=random) == 518
     with pytest.raises(runner.RunError, match="--random-weights"):
         runner.load_model("ckpt", random_weights=True)
 
@@ -268,6 +268,18 @@ def test_run_on_a_folder_prints_a_short_report_with_the_shipped_weights_note(cap
     assert summary["pretrained"] == "small_scenes" and summary["warnings"] == []
     assert "example_metrics" not in summary   # only the example has a ground truth to score against
     assert len(eio.read_tum(tmp_path / "out" / "trajectory_tum.txt")[0]) == 3
+
+
+def test_without_size_the_shipped_weights_get_frames_of_their_training_width(capsys, tmp_path):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in range(2):
+        Image.fromarray(np.full((168, 224, 3), 40 * (i + 1), np.uint8)).save(folder / f"{i}.png")
+    code, out, err = run_cli(capsys, "run", folder, "--out", tmp_path / "out", "--no-compilation-cache")
+    assert code == 0, err
+    assert "no --size: frames are resized to 112 wide, the width the shipped weights were trained at" in err
+    summary = eio.read_json(tmp_path / "out" / "summary.json")
+    assert (summary["input"]["image_width"], summary["input"]["image_height"]) == (112, 84)
 
 
 def write_video(path: Path, frames_folder: Path) -> Path:

@@ -46,7 +46,7 @@ from evict3r_jax.runner.options import (CAMERA_MODES, DEFAULT_CACHE_DIR, DEFAULT
                                         DEFAULT_POLICY, SUPPORTED_DTYPES, RunError, RunOptions, policy_for)
 from evict3r_jax.runner.outputs import (DEPTH_DIR, EXAMPLE_INPUT_DIR, FRAMES_DIR, INTRINSICS_JSON, POINTS_PLY,
                                         SCENE_GLB, SUMMARY_JSON, TRAJECTORY_TUM)
-from evict3r_jax.runner.pipeline import (Run, StreamResult, StreamStart, example_metrics, example_run_size,
+from evict3r_jax.runner.pipeline import (Run, StreamResult, StreamStart, example_metrics, default_run_size,
                                          example_size, finish, jitted_step, prepare_example, resume_stream,
                                          run_example, run_stream_to_dir, set_up, stream)
 from evict3r_jax.runner.plan import cache_bytes_by_part, open_input, plan_cache

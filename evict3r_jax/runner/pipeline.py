@@ -504,9 +504,10 @@ def example_size(size: int = eio.DEFAULT_TARGET_SIZE) -> tuple[int, int]:
     return size, max(14, eio.round_to_patch_multiple(size * 392 / 518))
 
 
-def example_run_size(model: LoadedModel | None = None, checkpoint=None, preset: str | None = None,
+def default_run_size(model: LoadedModel | None = None, checkpoint=None, preset: str | None = None,
                      random_weights: bool = False, track: bool = False) -> int:
-    """The example's default width: the shipped weights' training width (112) when they are used, else 518."""
+    """The model input width without --size: the shipped weights' training width (112) when they are used (they
+    are far worse on frames of another size), else upstream's 518."""
     from evict3r_jax import pretrained
 
     if model is not None:
@@ -594,7 +595,7 @@ def run_example(out_dir: str | os.PathLike, n_frames: int = 16, size: int | None
     if out_dir.exists() and not out_dir.is_dir():
         raise RunError(f"option --out: {out_dir} exists and is not a directory")
     if size is None:
-        size = example_run_size(kwargs.get("model"), kwargs.get("checkpoint"), kwargs.get("preset"),
+        size = default_run_size(kwargs.get("model"), kwargs.get("checkpoint"), kwargs.get("preset"),
                                 bool(kwargs.get("random_weights")), kwargs.get("track") is not None)
     fields = {f.name for f in dataclasses.fields(RunOptions)}
     check_options(RunOptions(**{k: v for k, v in kwargs.items() if k in fields}, size=size))  # before writing
