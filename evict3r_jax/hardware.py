@@ -104,7 +104,8 @@ def fast_bf16_matmul() -> bool:
     """Whether a bf16 x bf16 -> f32 dot beats an f32 dot on the target platform (``target_platform``).
 
     True on GPU/TPU and on CPUs with AMX-BF16 (XLA sends such dots to AMX tiles: 5-6x the f32 rate, measured).
-    False on other CPUs: on AVX2 (AMD EPYC) XLA emulates the bf16 dot, 1.3-1.9x slower than f32 (measured).
+    False on other CPUs: on AVX2 (AMD EPYC) XLA emulates the bf16 dot, 1.3-1.9x slower than f32 (measured); on an
+    AVX-512 EPYC (Zen 5) the whole mid step with native bf16 dots ran 1.08x slower than in f32.
     ``EVICT3R_BF16_MATMUL=native|f32`` overrides the choice.
     """
     return _fast_bf16_matmul_on(target_platform())
