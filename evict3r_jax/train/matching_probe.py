@@ -14,6 +14,11 @@ frame 0 (the no-turn answer).
 Why it exists: the shipped ``small`` model never learned poses (README, Training), and this task separates "cannot
 find cross-frame correspondences" from everything realistic rendering adds (sub-patch motion, parallax, light).
 Training seeds and held-out seeds are disjoint; the batch of step i depends only on i. Prints JSON lines.
+
+``--corr-weight W`` adds the correspondence loss on the global attention (``train.correspondence``: the rolled
+copy's exact matches); ``--readout`` trains, beside the model, a relative-position read-out of frame 1's rotation
+from where its patches attend in frame 0, which tells "the attention holds the turn" from "the camera head reads it"
+(docs/training.md has the numbers).
 """
 
 from __future__ import annotations
