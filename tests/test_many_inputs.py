@@ -92,3 +92,29 @@ def test_on_two_devices_the_members_are_stacked_and_sharded(inputs, tmp_path):
         for key in ("depth", "world_points", "extrinsic"):
             np.testing.assert_allclose(b[key], a[key], rtol=1e-4, atol=1e-5, err_msg=f"{rel} {key}")
     assert len(npz_files(both / "b")) == LENGTHS["b"]
+
+
+def test_out_of_memory_allocating_any_members_state_is_the_memory_message(inputs, tmp_path, capsys, monkeypatch):
+    """Every member's state is allocated inside the out-of-memory handling: a RESOURCE_EXHAUSTED on the second
+    member's state gives the memory message (exit 3), not an internal error with a traceback."""
+    import jax
+    import jax.numpy as jnp
+
+    from evict3r_jax.runner import plan as plan_module
+
+    real = plan_module.CachePlan.make_state
+    allocations = []
+
+    def make_state(self, *args, **kwargs):
+        if not isinstance(jnp.zeros(()), jax.core.Tracer):   # a real allocation, not eval_shape's shapes
+            allocations.append(self)
+            if len(allocations) == 2:
+                raise RuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 1.00GiB")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(plan_module.CachePlan, "make_state", make_state)
+    code = cli.main(["run", str(inputs / "a"), str(inputs / "b"), "--out", str(tmp_path / "o"), *COMMON])
+    err = capsys.readouterr().err
+    assert code == 3 and len(allocations) == 2, err
+    assert "out of memory allocating the model and the stream state" in err and "--budget" in err
+    assert "Traceback" not in err

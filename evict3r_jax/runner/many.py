@@ -22,9 +22,9 @@ from evict3r_jax import io as eio
 from evict3r_jax.runner import outputs as out
 from evict3r_jax.runner.models import load_model
 from evict3r_jax.runner.options import RunError, RunOptions, check_options, resolve_options
-from evict3r_jax.runner.pipeline import (Run, StreamResult, StreamStart, _allocate, _frame_name, finish,
-                                         set_up)
+from evict3r_jax.runner.pipeline import Run, StreamResult, _allocate, _frame_name, finish, set_up
 from evict3r_jax.runner.plan import cache_bytes_by_part, open_input
+from evict3r_jax.trees import tree_bytes
 
 logger = logging.getLogger("evict3r_jax.runner")
 
@@ -112,8 +112,9 @@ def stream_many(runs: list[Run], progress: bool = True) -> list[StreamResult]:
         stacked = _stacking(runs)   # None: members layout; else (mesh, capacity tokens, camera capacity frames)
         make = ((lambda run: run.plan.make_state()) if stacked is None else
                 (lambda run: run.plan.make_state(capacity_tokens=stacked[1], camera_capacity_frames=stacked[2])))
-        params, first_state = _allocate(runs[0], StreamStart(state=make(runs[0])), device)
-        states = (first_state, *(make(run) for run in runs[1:]))   # one model: its parameters once for all
+        # One model: its parameters once for all; every member's state inside the out-of-memory message's reach.
+        params, states = _allocate(runs[0], lambda: tuple(make(run) for run in runs), device,
+                                   cache_bytes=sum(tree_bytes(run.abstract_state) for run in runs))
         for run, state in zip(runs, states):
             run.summary["cache"]["bytes"] = cache_bytes_by_part(state)
         if stacked is not None:

@@ -224,16 +224,17 @@ def _device_params(loaded: LoadedModel, dtype: str, device):
     return model_lib.cast_params(params, jnp.bfloat16) if dtype == "bfloat16" else params
 
 
-def _allocate(run: Run, start: StreamStart, device):
-    """The parameters on the device and the stream state; MemoryError saying how large the cache is when either
-    does not fit (the message a user acts on: a smaller budget or capacity)."""
+def _allocate(run: Run, make_state, device, cache_bytes: int | None = None):
+    """The parameters on the device and ``make_state()`` (the stream state, or several inputs' states); MemoryError
+    saying how large the cache is (``cache_bytes``, default the run's) when either does not fit (the message a
+    user acts on: a smaller budget or capacity)."""
     try:
         params = _device_params(run.loaded, run.plan.options.dtype, device)
-        return params, (start.state if start.state is not None else run.plan.make_state())
+        return params, make_state()
     except Exception as error:  # noqa: BLE001 - XLA reports an allocation failure as RESOURCE_EXHAUSTED
         if not isinstance(error, MemoryError) and "RESOURCE_EXHAUSTED" not in str(error):
             raise
-        cache_mib = tree_bytes(run.abstract_state) / 2**20
+        cache_mib = (tree_bytes(run.abstract_state) if cache_bytes is None else cache_bytes) / 2**20
         raise MemoryError(f"out of memory allocating the model and the stream state on {device} (the cache "
                           f"alone is {cache_mib:.0f} MiB): pass a smaller --budget or --capacity-frames "
                           f"({type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''})") from error
@@ -275,7 +276,8 @@ def stream(run: Run, start: StreamStart | None = None, progress: bool = True,
     bar = _progress_bar(run.opened.n_frames, first, progress)
     try:
         device = jax.devices()[0]
-        params, state = _allocate(run, start, device)
+        params, state = _allocate(run, lambda: start.state if start.state is not None else run.plan.make_state(),
+                                  device)
         run.summary["cache"]["bytes"] = cache_bytes_by_part(state)
         run.summary["cache"]["camera_capacity_frames"] = int(state.camera.valid.shape[-1]) // cfg.camera_iterations
         tracker = None
