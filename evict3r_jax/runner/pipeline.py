@@ -509,7 +509,7 @@ def example_size(size: int = eio.DEFAULT_TARGET_SIZE) -> tuple[int, int]:
 def default_run_size(model: LoadedModel | None = None, checkpoint=None, preset: str | None = None,
                      random_weights: bool = False, track: bool = False) -> int:
     """The model input width without --size: the shipped weights' training width (112) when they are used (they
-    are far worse on frames of another size), else upstream's 518."""
+    are worse on frames of another size), else upstream's 518."""
     from evict3r_jax import pretrained
 
     if model is not None:

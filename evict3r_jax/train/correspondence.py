@@ -155,13 +155,13 @@ class AttentionLoss:
 
 
 def attention_loss(cfg: ModelConfig, weight: float, layers: Sequence[int] | None = None,
-                   heads: Sequence[int] | None = None) -> AttentionLoss | None:
-    """The checked settings (layers default to the middle one, heads to all), or None at weight 0 (no loss)."""
+                   heads: Sequence[int] | None = None) -> AttentionLoss:
+    """The checked settings: a finite weight >= 0 (0: no loss), layers defaulting to the middle one, heads to
+    all."""
     if not (np.isfinite(weight) and weight >= 0):
         raise ValueError(f"--corr-weight must be a finite number >= 0, got {weight}")
-    chosen_layers_ = chosen_layers(cfg, layers)
-    chosen_heads_ = chosen_heads(cfg, range(cfg.num_heads) if heads is None else heads)
-    return AttentionLoss(float(weight), chosen_layers_, chosen_heads_) if weight > 0 else None
+    return AttentionLoss(float(weight), chosen_layers(cfg, layers),
+                         chosen_heads(cfg, range(cfg.num_heads) if heads is None else heads))
 
 
 def attention_cross_entropy(logits: Float[Array, "b h m m"], index: Int[Array, "b k p 4"],

@@ -126,11 +126,9 @@ def run(preset: str, steps: int, batch: int, lr: float, size: tuple[int, int], m
         raise ValueError(f"--size must be a multiple of the patch size {patch}, got {size[0]}x{size[1]}")
     if not 1 <= max_shift < size[0] // patch:
         raise ValueError(f"--shift must be between 1 and {size[0] // patch - 1} patches at width {size[0]}")
-    layers = correspondence.chosen_layers(cfg, corr_layers)
-    heads = correspondence.chosen_heads(cfg, range(cfg.num_heads) if corr_heads is None else corr_heads)
+    settings = correspondence.attention_loss(cfg, corr_weight, corr_layers, corr_heads)   # checked
+    layers, heads = settings.layers, settings.heads
     grid_hw = (size[1] // patch, size[0] // patch)
-    if not (np.isfinite(corr_weight) and corr_weight >= 0):
-        raise ValueError(f"--corr-weight must be a finite number >= 0, got {corr_weight}")
     params = (jax.tree_util.tree_map(jnp.asarray, model.init_params(cfg, seed=seed)), readout_init(seed))
     optimizer = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(lr, b1=0.9, b2=0.95, weight_decay=0.0))
     opt_state = optimizer.init(params)

@@ -144,7 +144,9 @@ def make_optimizer(opts: TrainOptions, params: dict) -> optax.GradientTransforma
 
 
 def attention_loss(opts: TrainOptions, cfg: config.ModelConfig) -> correspondence.AttentionLoss | None:
-    return correspondence.attention_loss(cfg, opts.corr_weight, opts.corr_layers, opts.corr_heads)
+    """The run's checked correspondence-loss settings, or None when its weight is 0 (no loss, no targets)."""
+    settings = correspondence.attention_loss(cfg, opts.corr_weight, opts.corr_layers, opts.corr_heads)
+    return settings if settings.weight > 0 else None
 
 
 def loss_fn(params: dict, batch: dict, cfg: config.ModelConfig, scale_anchor: float = 0.0, fit: bool = True,
