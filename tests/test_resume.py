@@ -156,6 +156,8 @@ def test_resume_gives_the_uninterrupted_results(killed, uninterrupted, capsys):
     assert summary["pretrained"] == "small_scenes" and summary["example_metrics"]["frames"] == N
     assert len(summary["timing"]["latency_ms"]) == N
     assert not resume.resume_dir(killed).exists()            # a finished run needs no resume point
+    code = cli.main(["run", "--resume", str(killed)])        # and resuming it says it is complete
+    assert code == 2 and "that run is complete" in capsys.readouterr().err
     assert not [p for p in killed.rglob(".*") if p.is_file()]   # the killed writes' temporary files are gone
 
 

@@ -450,6 +450,14 @@ def run_stream_to_dir(input: str | os.PathLike, out_dir: str | os.PathLike, *, m
     return finish(run, stream(run, progress=progress, checkpoint_every=checkpoint_every, on_frame=on_frame))
 
 
+def _completed(out_dir: Path) -> bool:
+    """Whether ``out_dir`` holds a finished run (its summary.json, readable, says "completed": true)."""
+    try:
+        return bool(eio.read_json(out_dir / out.SUMMARY_JSON).get("completed"))
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def resume_stream(out_dir: str | os.PathLike, *, input: str | os.PathLike | None = None,
                   model: LoadedModel | None = None, progress: bool = True, checkpoint_every: int | None = None,
                   on_frame=None, **given) -> dict:
@@ -462,6 +470,9 @@ def resume_stream(out_dir: str | os.PathLike, *, input: str | os.PathLike | None
     out_dir = Path(out_dir).expanduser()
     point = resume_lib.latest_point(out_dir)
     if point is None:
+        if _completed(out_dir):  # a finished run's resume points are removed
+            raise RunError(f"option --resume {out_dir}: that run is complete (summary.json says so); nothing to "
+                           "continue")
         raise RunError(f"option --resume {out_dir}: no resume point in {resume_lib.resume_dir(out_dir)} (a run "
                        "saves them with --checkpoint-every K)")
     record = resume_lib.read_record(point)
